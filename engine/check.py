@@ -1,0 +1,442 @@
+"""Checking a recipe against the registered plugins, and compiling it for the runner.
+
+Everything that can be known before a device opens is checked here, and every problem is
+collected with its location: the recipe's shape, device and step types, their parameters,
+device capabilities, the ``${...}`` references (the step exists earlier, declares the output,
+the types fit) and conditions. The result, a :class:`Compiled` recipe, is what the runner runs.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from microalign.engine import expr
+from microalign.engine.diagnostics import Diagnostics
+from microalign.engine.located_errors import report_validation
+from microalign.engine.recipe import DeviceFake, DeviceSpec, Recipe, Repeat, RepeatItem, Step
+from microalign.engine.registry import DeviceType, Registry, StepType, device_refs
+from microalign.engine.schema_types import SchemaNode, fits, type_of_value
+from microalign.engine.source import Located, Path_
+
+__all__ = ["Compiled", "CompiledDevice", "CompiledRepeat", "CompiledStep", "check"]
+
+Mode = str  # "real" or "fake"
+REPEAT_OUTPUTS = SchemaNode(
+    {"type": "object", "properties": {"iterations": {"type": "integer"}, "converged": {"type": "boolean"}}}
+)
+
+
+@dataclass(frozen=True)
+class CompiledStep:
+    id: str
+    kind: StepType
+    with_: Any
+    """The ``with:`` tree, strings with ``${...}`` replaced by :class:`expr.Template`."""
+    static_params: BaseModel | None
+    """The validated params when ``with:`` holds no reference (validated once)."""
+    when: expr.Template | bool | None
+    timeout_s: float | None
+    path: Path_
+
+
+@dataclass(frozen=True)
+class CompiledRepeat:
+    id: str | None
+    max: int
+    until: expr.Template | bool
+    body: tuple[CompiledStep | CompiledRepeat, ...]
+    when: expr.Template | bool | None
+    fail_if_not_converged: bool
+    path: Path_
+
+
+@dataclass(frozen=True)
+class CompiledDevice:
+    name: str
+    kind: DeviceType
+    params: BaseModel
+
+
+@dataclass
+class Compiled:
+    recipe: Recipe
+    source: Located
+    steps: tuple[CompiledStep | CompiledRepeat, ...]
+    devices: dict[Mode, dict[str, CompiledDevice]]
+    """Devices per mode: ``"real"`` (``use``) and ``"fake"`` (what ``--dry-run`` opens)."""
+    outputs: dict[str, Any]
+    calibration: Path | None
+    ids: dict[str, str] = field(default_factory=dict)
+    """Step id -> step type (``"repeat"`` for loops)."""
+
+
+def _fields(model: type[BaseModel]) -> list[str]:
+    return [info.alias or name for name, info in model.model_fields.items()]
+
+
+def _suggest(name: str, known: list[str]) -> str:
+    close = difflib.get_close_matches(name, known, n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+class _Checker:
+    def __init__(self, src: Located, registry: Registry, recipe_dir: Path) -> None:
+        self.src = src
+        self.reg = registry
+        self.dir = recipe_dir
+        self.diag = Diagnostics()
+        self.vars: dict[str, Any] = {}
+        self.all_ids: dict[str, Path_] = {}
+        self.ids: dict[str, str] = {}
+
+    # -- helpers
+    def err(self, path: Path_, message: str, *, key: bool = False, offset: int = 0) -> None:
+        self.diag.extend(self.src.error(path, message, key=key, offset=offset))
+
+    def compile_tree(self, value: Any, path: Path_, templates: list[tuple[Path_, expr.Template]]) -> Any:
+        if isinstance(value, str):
+            try:
+                t = expr.parse_template(value)
+            except expr.ExprError as exc:
+                self.err(path, f"in {value!r}: {exc.message}", offset=exc.offset)
+                return value
+            if t is None:
+                return value.replace("$${", "${")
+            templates.append((path, t))
+            return t
+        if isinstance(value, dict):
+            return {k: self.compile_tree(v, (*path, k), templates) for k, v in value.items()}
+        if isinstance(value, list):
+            return [self.compile_tree(v, (*path, i), templates) for i, v in enumerate(value)]
+        return value
+
+    def ref_type(self, ref: expr.Ref, scope: dict[str, SchemaNode], here: str | None) -> expr.Type:
+        head, name = ref.path[0], ref.path[1]
+        rest = ref.path[2:]
+        if head == "vars":
+            if name not in self.vars:
+                known = sorted(self.vars)
+                raise expr.ExprError(
+                    f"no variable {name!r} in vars{_suggest(str(name), known)}"
+                    f" (vars: {', '.join(known) or 'none'})",
+                    ref.offset,
+                )
+            value = self.vars[name]
+            for part in rest:
+                try:
+                    value = value[part]
+                except (KeyError, IndexError, TypeError):
+                    raise expr.ExprError(f"${{{ref.text}}}: vars.{name} has no element {part!r}", ref.offset) from None
+            return type_of_value(value)
+        if not isinstance(head, str) or head not in scope:
+            if head == here:
+                msg = f"step {head!r} cannot use its own outputs"
+            elif head in self.all_ids:
+                msg = f"step {head!r} runs later: a step can only use outputs of steps before it"
+            else:
+                known = sorted(self.all_ids)
+                msg = f"no step {head!r}{_suggest(str(head), known)}"
+            raise expr.ExprError(msg, ref.offset)
+        node: SchemaNode = scope[head]
+        walked = str(head)
+        for part in ref.path[1:]:
+            nxt = node.child(part)
+            if nxt is None:
+                if walked == head:
+                    props = sorted(node.schema.get("properties", {}))
+                    raise expr.ExprError(
+                        f"step {head!r} ({self.ids.get(str(head))}) has no output {part!r}"
+                        f"{_suggest(str(part), props)}; its outputs: {', '.join(props) or 'none'}",
+                        ref.offset,
+                    )
+                raise expr.ExprError(f"{walked} has no element {part!r}", ref.offset)
+            node = nxt
+            walked += f"[{part}]" if isinstance(part, int) else f".{part}"
+        kinds = node.kinds()
+        return next(iter(kinds)) if len(kinds) == 1 else "any"
+
+    def check_templates(
+        self,
+        templates: list[tuple[Path_, expr.Template]],
+        scope: dict[str, SchemaNode],
+        here: str | None,
+        expected_at: Any = None,
+    ) -> None:
+        for path, t in templates:
+            try:
+                for node, _ in t.nodes():
+                    kind = expr.infer(node, lambda r: self.ref_type(r, scope, here))
+                    if t.whole is not None and expected_at is not None:
+                        expected = expected_at(path)
+                        if expected is not None and not fits(kind, expected.kinds()):
+                            raise expr.ExprError(
+                                f"gives {kind}, but {path[-1]!r} expects {expected.describe()}", 0
+                            )
+            except expr.ExprError as exc:
+                offset = dict((id(n), o) for n, o in t.nodes()).get(id(node), 0) + exc.offset
+                self.err(path, exc.message, offset=offset)
+
+    def condition(
+        self, value: Any, path: Path_, scope: dict[str, SchemaNode], here: str | None
+    ) -> expr.Template | bool | None:
+        if value is None or isinstance(value, bool):
+            return value
+        templates: list[tuple[Path_, expr.Template]] = []
+        compiled = self.compile_tree(value, path, templates)
+        if not isinstance(compiled, expr.Template) or compiled.whole is None:
+            if isinstance(compiled, str):
+                self.err(path, f"{path[-1]!r} must be a condition such as ${{verify.within_tolerance}}, not {value!r}")
+            elif isinstance(compiled, expr.Template):
+                self.err(path, f"{path[-1]!r} must be one ${{...}} condition, not text around it")
+            return None
+        try:
+            kind = expr.infer(compiled.whole, lambda r: self.ref_type(r, scope, here))
+            if kind not in ("boolean", "any"):
+                self.err(path, f"{path[-1]!r} must give a boolean, but {value!r} gives {kind}", offset=2)
+        except expr.ExprError as exc:
+            self.err(path, exc.message, offset=2 + exc.offset)
+        return compiled
+
+    # -- devices
+    def device(self, name: str, spec: DeviceSpec, specs: dict[str, DeviceSpec]) -> dict[Mode, CompiledDevice]:
+        out: dict[Mode, CompiledDevice] = {}
+        base: Path_ = ("devices", name)
+        if spec.use is None and spec.fake is None:
+            self.err(base, f"device {name!r} needs 'use' (its type), or 'fake' for a dry-run-only device", key=True)
+            return out
+        variants: list[tuple[Mode, str, dict[str, Any], Path_]] = []
+        if spec.use is not None:
+            variants.append(("real", spec.use, spec.with_, base))
+        if spec.fake is not None:
+            variants.append(("fake", spec.fake.use, spec.fake.with_, (*base, "fake")))
+        for mode, use, params, path in variants:
+            kind = self.reg.devices.get(use)
+            if kind is None:
+                known = sorted(self.reg.devices)
+                self.err((*path, "use"), f"unknown device type {use!r}{_suggest(use, known)}; known: {', '.join(known)}")
+                continue
+            resolved = self.resolve_vars(params, (*path, "with"))
+            try:
+                model = kind.params.model_validate(resolved)
+            except ValidationError as exc:
+                report_validation(
+                    exc, resolved, (*path, "with"), self.src, self.diag,
+                    fields_at=lambda p, m=kind.params: _fields(m) if not p else None,
+                    what=f"device {name!r} ({use})",
+                )
+                continue
+            for fname, ref in device_refs(kind.params):
+                target = getattr(model, fname)
+                self.check_device_ref(target, ref.kind, (*path, "with", fname), specs, mode, f"device {name!r}")
+            compiled = CompiledDevice(name, kind, model)
+            out[mode] = compiled
+            if mode == "real" and kind.simulated and spec.fake is None:
+                out["fake"] = compiled
+        return out
+
+    def resolve_vars(self, value: Any, path: Path_) -> Any:
+        templates: list[tuple[Path_, expr.Template]] = []
+        tree = self.compile_tree(value, path, templates)
+        self.check_templates(templates, {}, None)
+        if self.diag:
+            return value
+
+        def subst(v: Any, p: Path_) -> Any:
+            if isinstance(v, expr.Template):
+                try:
+                    return _render(v, lambda r: _walk(self.vars[r.path[1]], r.path[2:]))
+                except (expr.ExprError, KeyError, IndexError, TypeError) as exc:
+                    self.err(p, f"cannot evaluate {v!r}: {exc}")
+                    return None
+            if isinstance(v, dict):
+                return {k: subst(x, (*p, k)) for k, x in v.items()}
+            if isinstance(v, list):
+                return [subst(x, (*p, i)) for i, x in enumerate(v)]
+            return v
+
+        return subst(tree, path)
+
+    def check_device_ref(
+        self, target: str, kind: type, path: Path_, specs: dict[str, DeviceSpec], mode: Mode, who: str
+    ) -> None:
+        spec = specs.get(target)
+        if spec is None:
+            self.err(path, f"{who}: no device named {target!r}{_suggest(target, sorted(specs))}")
+            return
+        use = spec.use if mode == "real" else (spec.fake.use if spec.fake else spec.use)
+        if mode == "real" and spec.use is None:
+            self.err(path, f"{who}: device {target!r} exists only in dry runs (it has no 'use')")
+            return
+        dtype = self.reg.devices.get(use or "")
+        if dtype is not None and not dtype.provides(kind):
+            self.err(path, f"{who}: device {target!r} ({use}) is not a {kind.__name__}")
+
+    # -- steps
+    def steps(
+        self, items: list[Step | RepeatItem], path: Path_, scope: dict[str, SchemaNode],
+        specs: dict[str, DeviceSpec],
+    ) -> tuple[CompiledStep | CompiledRepeat, ...]:
+        out: list[CompiledStep | CompiledRepeat] = []
+        for i, item in enumerate(items):
+            p = (*path, i)
+            if isinstance(item, RepeatItem):
+                when = self.condition(item.when, (*p, "when"), scope, item.id)
+                inner = dict(scope)
+                body = self.steps(item.repeat.steps, (*p, "repeat", "steps"), inner, specs)
+                until = self.condition(item.repeat.until, (*p, "repeat", "until"), inner, item.id)
+                scope.update(inner)
+                if item.id is not None:
+                    scope[item.id] = REPEAT_OUTPUTS
+                out.append(CompiledRepeat(item.id, item.repeat.max, until or False, body, when,
+                                          item.repeat.fail_if_not_converged, p))
+                continue
+            compiled = self.step(item, p, scope, specs)
+            if compiled is not None:
+                out.append(compiled)
+            kind = self.reg.steps.get(item.use)
+            scope[item.id] = SchemaNode(kind.outputs.model_json_schema(mode="serialization")) if kind else SchemaNode({})
+        return tuple(out)
+
+    def step(self, item: Step, p: Path_, scope: dict[str, SchemaNode], specs: dict[str, DeviceSpec]) -> CompiledStep | None:
+        when = self.condition(item.when, (*p, "when"), scope, item.id)
+        kind = self.reg.steps.get(item.use)
+        templates: list[tuple[Path_, expr.Template]] = []
+        base = (*p, "with")
+        tree = self.compile_tree(item.with_, base, templates)
+        if kind is None:
+            known = sorted(self.reg.steps)
+            self.err((*p, "use"), f"unknown step type {item.use!r}{_suggest(item.use, known)}; known: {', '.join(known)}")
+            self.check_templates(templates, scope, item.id)
+            return None
+        params_schema = SchemaNode(kind.params.model_json_schema())
+
+        def expected_at(path: Path_) -> SchemaNode | None:
+            node: SchemaNode | None = params_schema
+            for part in path[len(base):]:
+                node = node.child(part) if node is not None else None
+            return node
+
+        self.check_templates(templates, scope, item.id, expected_at)
+        ref_paths = {tp for tp, _ in templates}
+        static: BaseModel | None = None
+        try:
+            model = kind.params.model_validate(item.with_)
+            static = None if ref_paths else model
+        except ValidationError as exc:
+            report_validation(
+                exc, item.with_, base, self.src, self.diag,
+                fields_at=lambda q: _fields(kind.params) if not q else None,
+                skip=lambda q: any(q[: len(r) - len(base)] == r[len(base):] for r in ref_paths),
+                what=f"step {item.id!r} ({item.use})",
+            )
+        for fname, ref in device_refs(kind.params):
+            target = item.with_.get(fname, kind.params.model_fields[fname].default)
+            if not isinstance(target, str) or (*base, fname) in ref_paths:
+                continue
+            spec = specs.get(target)
+            modes = ["real"] if spec is not None and spec.use is not None else []
+            if spec is not None and (spec.fake is not None or spec.use is None):
+                modes.append("fake")
+            for mode in modes or ["real"]:
+                self.check_device_ref(target, ref.kind, (*base, fname), specs, mode, f"step {item.id!r}")
+        return CompiledStep(item.id, kind, tree, static, when, item.timeout_s, p)
+
+    def collect_ids(self, items: list[Step | RepeatItem], path: Path_) -> None:
+        for i, item in enumerate(items):
+            p = (*path, i)
+            ident = item.id
+            if ident is not None:
+                if ident in self.all_ids or ident == "vars":
+                    first = self.src.where((*self.all_ids.get(ident, ()), "id"))
+                    why = "is reserved" if ident == "vars" else f"is used twice (first at line {first.line})"
+                    self.err((*p, "id"), f"step id {ident!r} {why}")
+                else:
+                    self.all_ids[ident] = p
+                    self.ids[ident] = "repeat" if isinstance(item, RepeatItem) else item.use
+            if isinstance(item, RepeatItem):
+                self.collect_ids(item.repeat.steps, (*p, "repeat", "steps"))
+
+
+def _model_at(data: Any, path: Path_) -> type[BaseModel] | None:
+    """The recipe model that validates the mapping at ``path`` (for "did you mean" hints)."""
+    model: type[BaseModel] | None = Recipe
+    cur = data
+    parts = list(path)
+    while parts and model is not None:
+        part = parts.pop(0)
+        cur = cur[part] if isinstance(cur, (dict, list)) else None
+        if model is Recipe and part == "devices" and parts:
+            cur = cur[parts.pop(0)] if isinstance(cur, dict) else None
+            model = DeviceSpec
+        elif model is DeviceSpec and part == "fake":
+            model = DeviceFake
+        elif model in (Recipe, Repeat) and part == "steps" and parts:
+            cur = cur[parts.pop(0)] if isinstance(cur, list) else None
+            model = RepeatItem if isinstance(cur, dict) and "repeat" in cur else Step
+        elif model is RepeatItem and part == "repeat":
+            model = Repeat
+        else:
+            model = None
+    return model
+
+
+def _fields_of(model: type[BaseModel] | None) -> list[str] | None:
+    return _fields(model) if model is not None else None
+
+
+def _walk(value: Any, rest: tuple[str | int, ...]) -> Any:
+    for part in rest:
+        value = value[part]
+    return value
+
+
+def _render(t: expr.Template, lookup: Any) -> Any:
+    if t.whole is not None:
+        return expr.evaluate(t.whole, lookup)
+    return "".join(p if isinstance(p, str) else _fmt(expr.evaluate(p[0], lookup)) for p in t.parts)
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
+    """Check a loaded recipe; raise :class:`RecipeError` listing every problem found."""
+    c = _Checker(src, registry, recipe_dir)
+    data = src.data
+    if data is None:
+        c.err((), "the recipe is empty: it needs at least 'name' and 'steps'")
+        c.diag.raise_if_any()
+    if not isinstance(data, dict):
+        c.err((), f"a recipe is a mapping of keys (name, steps, ...), not a {type(data).__name__}")
+        c.diag.raise_if_any()
+    try:
+        recipe = Recipe.model_validate(data)
+    except ValidationError as exc:
+        fields_at = lambda p: _fields_of(_model_at(data, p))  # noqa: E731
+        report_validation(exc, data, (), src, c.diag, fields_at=fields_at)
+        c.diag.raise_if_any()
+        raise  # unreachable: a validation error always has problems
+    c.vars = dict(recipe.vars)
+    c.collect_ids(recipe.steps, ("steps",))
+    devices: dict[Mode, dict[str, CompiledDevice]] = {"real": {}, "fake": {}}
+    for name, spec in recipe.devices.items():
+        for mode, compiled in c.device(name, spec, recipe.devices).items():
+            devices[mode][name] = compiled
+    scope: dict[str, SchemaNode] = {}
+    steps = c.steps(recipe.steps, ("steps",), scope, recipe.devices)
+    out_templates: list[tuple[Path_, expr.Template]] = []
+    outputs = {k: c.compile_tree(v, ("outputs", k), out_templates) for k, v in recipe.outputs.items()}
+    c.check_templates(out_templates, scope, None)
+    calibration = None
+    if recipe.calibration is not None:
+        calibration = (recipe_dir / recipe.calibration).resolve()
+        if not calibration.is_file():
+            c.err(("calibration",), f"calibration file {recipe.calibration!r} not found (looked at {calibration})")
+    c.diag.raise_if_any()
+    return Compiled(recipe, src, steps, devices, outputs, calibration, c.ids)

@@ -1,0 +1,178 @@
+"""The ``microalign`` command line.
+
+Start-up is kept light: this module imports only argparse and the standard library at the top;
+each command imports what it needs (pydantic for recipes, numpy and OpenCV inside plugins,
+rerun only inside the recorder). ``microalign --help`` imports none of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_ABORTED = 0, 1, 2, 130
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="microalign",
+        description="Vision-guided microassembly: run, check and replay YAML recipes.",
+    )
+    p.add_argument("-p", "--plugin", action="append", default=[], metavar="MODULE",
+                   help="load a plugin module by name (repeatable)")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    r = sub.add_parser("run", help="run a recipe", description="Run a recipe and record it.")
+    r.add_argument("recipe", type=Path, help="the recipe file (YAML)")
+    r.add_argument("--dry-run", action="store_true",
+                   help="use each device's fake (the simulated bench): no hardware moves")
+    r.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="sets",
+                   help="override a recipe field, e.g. vars.seed=3 (value parsed as YAML; repeatable)")
+    r.add_argument("--json", action="store_true",
+                   help="print one JSON object (run_dir, status, outputs, steps, truth) and nothing else")
+    r.add_argument("--logs", type=Path, default=None, metavar="DIR",
+                   help="where run records go (default: $MICROALIGN_LOGS or ./logs)")
+    r.add_argument("--viewer", action="store_true", help="also stream to a live Rerun viewer it spawns")
+    r.add_argument("--connect", metavar="URL", default=None,
+                   help="also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    r.add_argument("--image-codec", choices=("lossless", "jpeg"), default="lossless",
+                   help="how images are stored in run.rrd (default lossless)")
+    r.add_argument("--no-rrd", action="store_true", help="do not write run.rrd (events and summary only)")
+
+    v = sub.add_parser("validate", help="check recipes without opening any device")
+    v.add_argument("recipes", type=Path, nargs="+", help="recipe files")
+    v.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="sets",
+                   help="check with these overrides applied")
+
+    pl = sub.add_parser("plugins", help="list step and device types with their parameters")
+    pl.add_argument("--json", action="store_true", help="machine-readable output")
+
+    sub.add_parser("schema", help="print the JSON Schema of recipes (for editors)")
+
+    rp = sub.add_parser("replay", help="open a run's recording in the Rerun viewer")
+    rp.add_argument("run_dir", type=Path, help="a run folder (logs/...) or a .rrd file")
+    rp.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
+    rp.add_argument("--web-port", type=int, default=None, help="web viewer port (default: a free one)")
+    rp.add_argument("--data-port", type=int, default=None, help="port serving the .rrd (default: a free one)")
+    return p
+
+
+def _plugins(extra: list[str]) -> Any:
+    from microalign.engine.plugins import load_plugins
+
+    return load_plugins(extra)
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from microalign.engine.diagnostics import RecipeError
+    from microalign.engine.load import load_recipe
+
+    plugins = _plugins(args.plugin)
+    bad = 0
+    for path in args.recipes:
+        try:
+            c = load_recipe(path, plugins.registry, args.sets)
+        except RecipeError as exc:
+            bad += 1
+            print(exc, file=sys.stderr)
+            continue
+        print(f"{path}: ok ({len(c.ids)} steps, {len(c.recipe.devices)} devices)")
+    return EXIT_USAGE if bad else EXIT_OK
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from microalign.engine.console import Console, print_result
+    from microalign.engine.load import load_recipe
+    from microalign.engine.observe import Observers
+    from microalign.engine.run import RecordingOptions
+    from microalign.engine.runner import Runner
+
+    plugins = _plugins(args.plugin)
+    compiled = load_recipe(args.recipe, plugins.registry, args.sets)
+    logs = args.logs or Path(os.environ.get("MICROALIGN_LOGS", "logs"))
+    console = None
+    if not args.json:
+        console = Console()
+        plugins.pm.register(console, name="microalign.console")
+    recording = RecordingOptions(not args.no_rrd, args.viewer, args.connect, args.image_codec)
+    runner = Runner(compiled, Observers(plugins.pm), dry_run=args.dry_run, logs_dir=logs,
+                    recording=recording, recipe_dir=args.recipe.resolve().parent)
+    result = runner.run()
+    s = result.summary
+    if args.json:
+        keys = ("run_dir", "status", "outputs", "steps", "truth", "error")
+        print(json.dumps({k: s[k] for k in keys if k in s}))
+    else:
+        print_result(s, sys.stdout)
+    return {"succeeded": EXIT_OK, "aborted": EXIT_ABORTED}.get(result.status, EXIT_FAILED)
+
+
+def cmd_plugins(args: argparse.Namespace) -> int:
+    from microalign.engine.reference import describe_plugins, format_plugins
+
+    info = describe_plugins(_plugins(args.plugin).registry)
+    print(json.dumps(info, indent=2) if args.json else format_plugins(info))
+    return EXIT_OK
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from microalign.engine.reference import recipe_schema
+
+    print(json.dumps(recipe_schema(_plugins(args.plugin).registry), indent=2))
+    return EXIT_OK
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from microalign.engine.errors import MicroalignError
+    from microalign.engine.viewer import open_viewer, serve_web
+
+    rrd = args.run_dir / "run.rrd" if args.run_dir.is_dir() else args.run_dir
+    if not rrd.is_file():
+        raise MicroalignError(f"{args.run_dir}: no recording (run.rrd) found")
+    if not args.web:
+        return open_viewer(rrd)
+    with serve_web(rrd, args.web_port, args.data_port) as server:
+        server.wait_ready(30.0)
+        print(server.url, flush=True)
+        print("serving; press Ctrl-C to stop", file=sys.stderr, flush=True)
+        try:
+            server.wait()
+        except KeyboardInterrupt:
+            pass
+    return EXIT_OK
+
+
+COMMANDS = {"run": cmd_run, "validate": cmd_validate, "plugins": cmd_plugins,
+            "schema": cmd_schema, "replay": cmd_replay}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_ABORTED
+    except Exception as exc:
+        from microalign.engine.diagnostics import RecipeError
+        from microalign.engine.errors import MicroalignError
+
+        if isinstance(exc, RecipeError):
+            print(exc, file=sys.stderr)
+            return EXIT_USAGE
+        if isinstance(exc, MicroalignError):
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_FAILED
+        if os.environ.get("MICROALIGN_DEBUG"):
+            raise
+        print(f"internal error: {type(exc).__name__}: {exc} (set MICROALIGN_DEBUG=1 for the traceback; "
+              "please report it)", file=sys.stderr)
+        return EXIT_FAILED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""The console observer: a live line per step and a result table at the end."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Mapping
+from typing import IO, Any
+
+from microalign.engine.hookspecs import hookimpl
+from microalign.engine.run import RunInfo, StepInfo, StepResult
+
+__all__ = ["Console", "format_value", "print_result"]
+
+_MARK = {"ok": "ok", "skipped": "skip", "failed": "FAILED", "aborted": "ABORTED", "timeout": "TIMEOUT"}
+
+
+def format_value(value: Any) -> str:
+    """A short human form of an output: floats to 4 significant digits, lists in brackets."""
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(format_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{" + ", ".join(f"{k}: {format_value(v)}" for k, v in value.items()) + "}"
+    return str(value)
+
+
+class Console:
+    """Prints progress to ``stream`` (stderr by default); registered for one run."""
+
+    def __init__(self, stream: IO[str] | None = None) -> None:
+        self.out = stream or sys.stderr
+        self.tty = self.out.isatty()
+
+    def _label(self, step: StepInfo) -> str:
+        it = "".join(f"[{i}]" for i in step.iteration)
+        return f"{step.id}{it}"
+
+    @hookimpl
+    def microalign_run_started(self, run: RunInfo) -> None:
+        mode = " (dry run)" if run.dry_run else ""
+        print(f"running {run.recipe_name}{mode}: {run.run_dir}", file=self.out, flush=True)
+
+    @hookimpl
+    def microalign_step_started(self, step: StepInfo) -> None:
+        if self.tty:
+            print(f"  ...     {self._label(step):<28} {step.use}", end="\r", file=self.out, flush=True)
+
+    @hookimpl
+    def microalign_step_finished(self, step: StepInfo, result: StepResult) -> None:
+        mark = _MARK.get(result.status, result.status)
+        line = f"  {mark:<7} {self._label(step):<28} {step.use:<18} {result.duration_s:8.3f} s"
+        clear = "\x1b[2K" if self.tty else ""
+        print(clear + line, file=self.out, flush=True)
+
+
+def print_result(summary: Mapping[str, Any], out: IO[str]) -> None:
+    """The end of a run for people: the recipe's outputs, the status and where the record is."""
+    outputs = summary.get("outputs") or {}
+    if outputs:
+        width = max(len(k) for k in outputs)
+        print("\nresult:", file=out)
+        for key, value in outputs.items():
+            print(f"  {key:<{width}}  {format_value(value)}", file=out)
+    error = summary.get("error")
+    print(f"\n{summary['status']}" + (f": {error['message']}" if error else ""), file=out)
+    print(f"record: {summary['run_dir']}", file=out, flush=True)

@@ -1,0 +1,196 @@
+"""What a step (``StepContext``) and a device (``DeviceContext``) receive from the engine."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+from microalign.engine.clock import Clock
+from microalign.engine.errors import MicroalignError, RunAborted, StepTimeout
+from microalign.engine.protocols import GroundTruth
+from microalign.engine.run import StepInfo
+from microalign.engine.values import (
+    CameraFrame,
+    Circle2D,
+    Ellipse2D,
+    Image,
+    Line2D,
+    LoggedValue,
+    Points2D,
+    Scalar,
+    Text,
+    Vector3D,
+)
+
+__all__ = ["DeviceContext", "StepContext", "StepLogger"]
+
+T = TypeVar("T")
+
+
+def _lookup(devices: Mapping[str, object], name: str, kind: type[T], who: str) -> T:
+    try:
+        dev = devices[name]
+    except KeyError:
+        known = ", ".join(sorted(devices)) or "none"
+        raise MicroalignError(f"{who}: no device named {name!r} (devices: {known})") from None
+    if not isinstance(dev, kind):
+        raise MicroalignError(
+            f"{who}: device {name!r} ({type(dev).__name__}) does not provide {kind.__name__}"
+        )
+    return dev
+
+
+class StepLogger:
+    """Log intermediates of a step; every call reaches the observers (event log, Rerun, ...).
+
+    Image points are ``(u, v)`` px; vectors are in the manipulator frame; angles in degrees.
+    """
+
+    def __init__(self, emit: Callable[[LoggedValue], None]) -> None:
+        self._emit = emit
+
+    def image(self, camera: str, image: Any, meta: Mapping[str, Any] | None = None) -> None:
+        """A frame as the step saw it, shape ``(height, width)``."""
+        self._emit(Image(camera, image, dict(meta or {})))
+
+    def points(self, camera: str, label: str, points_uv: Any, radius_px: float = 1.5) -> None:
+        """Feature points ``(N, 2)`` on a camera's image, and what they belong to."""
+        self._emit(Points2D(camera, label, points_uv, radius_px))
+
+    def circle(self, camera: str, label: str, center_uv: tuple[float, float], radius_px: float) -> None:
+        """A fitted circle on a camera's image."""
+        self._emit(Circle2D(camera, label, (float(center_uv[0]), float(center_uv[1])), float(radius_px)))
+
+    def ellipse(
+        self,
+        camera: str,
+        label: str,
+        center_uv: tuple[float, float],
+        half_axes_px: tuple[float, float],
+        angle_deg: float = 0.0,
+    ) -> None:
+        """A fitted ellipse on a camera's image."""
+        self._emit(
+            Ellipse2D(
+                camera,
+                label,
+                (float(center_uv[0]), float(center_uv[1])),
+                (float(half_axes_px[0]), float(half_axes_px[1])),
+                float(angle_deg),
+            )
+        )
+
+    def line(self, camera: str, label: str, points_uv: Any) -> None:
+        """A polyline ``(N, 2)`` on a camera's image."""
+        self._emit(Line2D(camera, label, points_uv))
+
+    def vector(
+        self,
+        name: str,
+        vector: tuple[float, float, float],
+        origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        """A 3-D vector in the manipulator frame, drawn under ``/world/<name>``."""
+        self._emit(Vector3D(name, _vec3(vector), _vec3(origin)))
+
+    def frame(
+        self,
+        camera: str,
+        rotation: Any,
+        scale_um_per_px: tuple[float, float],
+        image_size_px: tuple[int, int],
+    ) -> None:
+        """A camera's pose ``[n o a]`` and scales, drawn as a frustum in the 3-D view."""
+        rows = tuple(_vec3(row) for row in rotation)
+        self._emit(
+            CameraFrame(
+                camera,
+                rows,
+                (float(scale_um_per_px[0]), float(scale_um_per_px[1])),
+                (int(image_size_px[0]), int(image_size_px[1])),
+            )
+        )
+
+    def scalar(self, name: str, value: float, unit: str = "") -> None:
+        """A number worth plotting; degrees (``unit="deg"``) go to ``/angles/<name>``."""
+        self._emit(Scalar(name, float(value), unit))
+
+    def text(self, text: str, level: str = "info") -> None:
+        """A line for the run's log (debug, info, warning, error)."""
+        if level not in ("debug", "info", "warning", "error"):
+            raise ValueError(f"log level must be debug, info, warning or error, not {level!r}")
+        self._emit(Text(text, level))  # type: ignore[arg-type]
+
+
+def _vec3(v: Any) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in v)
+    return (x, y, z)
+
+
+class StepContext:
+    """What a step's run function receives besides its params.
+
+    ``device(name, Protocol)`` is the only way to hardware; ``log`` records intermediates;
+    ``check_cancelled()`` should be called in long loops (every frame of a search): it raises
+    when the run is aborted or the step's timeout has passed.
+    """
+
+    def __init__(
+        self,
+        step: StepInfo,
+        devices: Mapping[str, object],
+        clock: Clock,
+        log: StepLogger,
+        recipe_dir: Path,
+        calibration_path: Path | None = None,
+        deadline: float | None = None,
+        cancelled: Callable[[], bool] = lambda: False,
+    ) -> None:
+        self.step = step
+        self.clock = clock
+        self.log = log
+        self.recipe_dir = recipe_dir
+        self.calibration_path = calibration_path
+        self._devices = devices
+        self._deadline = deadline
+        self._cancelled = cancelled
+
+    def device(self, name: str, kind: type[T]) -> T:
+        """The device ``name``, checked to provide ``kind`` (a Protocol of engine.protocols)."""
+        who = f"step {self.step.id!r}"
+        dev = _lookup(self._devices, name, object, who)
+        if isinstance(dev, GroundTruth):
+            raise MicroalignError(
+                f"{who}: device {name!r} holds the simulation's ground truth and is not available "
+                "to steps; use the cameras and stages it drives"
+            )
+        return _lookup(self._devices, name, kind, who)
+
+    def check_cancelled(self) -> None:
+        """Raise :class:`RunAborted` or :class:`StepTimeout` if the step must stop now."""
+        if self._cancelled():
+            raise RunAborted(f"step {self.step.id!r}: run aborted")
+        if self._deadline is not None and self.clock.monotonic() > self._deadline:
+            raise StepTimeout(f"step {self.step.id!r}: timeout passed")
+
+
+class DeviceContext:
+    """What a device class receives besides its params: its name, the clock, the devices
+    declared before it (a simulated camera finds its bench here) and the recipe's folder."""
+
+    def __init__(
+        self,
+        name: str,
+        devices: Mapping[str, object],
+        clock: Clock,
+        recipe_dir: Path,
+    ) -> None:
+        self.name = name
+        self.clock = clock
+        self.recipe_dir = recipe_dir
+        self._devices = devices
+
+    def device(self, name: str, kind: type[T]) -> T:
+        """Another device of the run, checked to be of ``kind`` (a Protocol or a class)."""
+        return _lookup(self._devices, name, kind, f"device {self.name!r}")

@@ -1,0 +1,454 @@
+"""The ``${...}`` reference and expression language of recipes.
+
+A small tokenizer and recursive-descent parser; evaluation walks the tree. There is no eval, no
+attribute access on Python objects and no calls: a reference is a dotted path looked up by the
+caller (``vars.seed``, ``fit_l.center_uv[0]``), the rest is arithmetic, comparison and logic::
+
+    expr    := or
+    or      := and ("or" and)*
+    and     := not ("and" not)*
+    not     := "not" not | cmp
+    cmp     := sum (("==" | "!=" | "<" | "<=" | ">" | ">=") sum)?
+    sum     := term (("+" | "-") term)*
+    term    := unary (("*" | "/" | "%") unary)*
+    unary   := "-" unary | "+" unary | atom
+    atom    := NUMBER | STRING | "true" | "false" | "null" | ref | "(" expr ")"
+    ref     := NAME ("." NAME | "[" INTEGER "]")*
+
+In a recipe value, a string that is exactly ``${expr}`` takes the expression's value and type; a
+string with text around ``${...}`` is a template and gives a string; ``$${`` writes a literal
+``${``. Types are checked statically (:func:`infer`) before anything runs.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+__all__ = [
+    "ExprError",
+    "Node",
+    "Ref",
+    "Template",
+    "evaluate",
+    "infer",
+    "parse",
+    "parse_template",
+    "refs",
+]
+
+Type = Literal["number", "integer", "boolean", "string", "array", "object", "null", "any"]
+
+
+class ExprError(Exception):
+    """A problem in an expression, at character ``offset`` of the expression text."""
+
+    def __init__(self, message: str, offset: int) -> None:
+        super().__init__(message)
+        self.message = message
+        self.offset = offset
+
+
+# ---------------------------------------------------------------- tokens
+
+_TOKEN = re.compile(
+    r"""(?P<ws>\s+)
+      | (?P<num>(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?)
+      | (?P<str>"(?:[^"\\]|\\.)*"|'(?:[^'\\]|\\.)*')
+      | (?P<name>[A-Za-z_][A-Za-z0-9_]*)
+      | (?P<op>==|!=|<=|>=|[-+*/%<>().\[\]])
+    """,
+    re.VERBOSE,
+)
+_KEYWORDS = {"and", "or", "not", "true", "false", "null"}
+
+
+@dataclass(frozen=True)
+class _Tok:
+    kind: str  # num, str, name, op, end
+    text: str
+    offset: int
+
+
+def _tokenize(src: str) -> list[_Tok]:
+    out: list[_Tok] = []
+    pos = 0
+    while pos < len(src):
+        m = _TOKEN.match(src, pos)
+        if m is None:
+            bad = src[pos]
+            hint = " (calls and attribute access are not part of the language)" if bad in ",{}@" else ""
+            raise ExprError(f"unexpected character {bad!r}{hint}", pos)
+        kind = m.lastgroup or ""
+        if kind != "ws":
+            out.append(_Tok(kind, m.group(), pos))
+        pos = m.end()
+    out.append(_Tok("end", "", len(src)))
+    return out
+
+
+# ---------------------------------------------------------------- tree
+
+
+@dataclass(frozen=True)
+class Const:
+    value: Any
+    offset: int
+
+
+@dataclass(frozen=True)
+class Ref:
+    """A reference: ``path`` is the dotted names and integer indexes, e.g. ``("fit", "center_uv", 0)``."""
+
+    path: tuple[str | int, ...]
+    offset: int
+
+    @property
+    def text(self) -> str:
+        out = str(self.path[0])
+        for part in self.path[1:]:
+            out += f"[{part}]" if isinstance(part, int) else f".{part}"
+        return out
+
+
+@dataclass(frozen=True)
+class Unary:
+    op: str
+    operand: Node
+    offset: int
+
+
+@dataclass(frozen=True)
+class Binary:
+    op: str
+    left: Node
+    right: Node
+    offset: int
+
+
+Node = Const | Ref | Unary | Binary
+
+
+class _Parser:
+    def __init__(self, src: str) -> None:
+        self.toks = _tokenize(src)
+        self.i = 0
+
+    @property
+    def tok(self) -> _Tok:
+        return self.toks[self.i]
+
+    def take(self) -> _Tok:
+        t = self.toks[self.i]
+        self.i += 1
+        return t
+
+    def at(self, *texts: str) -> bool:
+        t = self.tok
+        return t.kind in ("op", "name") and t.text in texts
+
+    def expect(self, text: str) -> _Tok:
+        if not self.at(text):
+            raise ExprError(f"expected {text!r}, found {self.tok.text or 'end of expression'!r}", self.tok.offset)
+        return self.take()
+
+    def parse(self) -> Node:
+        if self.tok.kind == "end":
+            raise ExprError("empty expression", 0)
+        node = self.or_()
+        if self.tok.kind != "end":
+            raise ExprError(f"unexpected {self.tok.text!r} after the expression", self.tok.offset)
+        return node
+
+    def or_(self) -> Node:
+        node = self.and_()
+        while self.at("or"):
+            t = self.take()
+            node = Binary("or", node, self.and_(), t.offset)
+        return node
+
+    def and_(self) -> Node:
+        node = self.not_()
+        while self.at("and"):
+            t = self.take()
+            node = Binary("and", node, self.not_(), t.offset)
+        return node
+
+    def not_(self) -> Node:
+        if self.at("not"):
+            t = self.take()
+            return Unary("not", self.not_(), t.offset)
+        return self.cmp()
+
+    def cmp(self) -> Node:
+        node = self.sum()
+        if self.at("==", "!=", "<", "<=", ">", ">="):
+            t = self.take()
+            node = Binary(t.text, node, self.sum(), t.offset)
+            if self.at("==", "!=", "<", "<=", ">", ">="):
+                raise ExprError("chained comparisons are not supported; use 'and'", self.tok.offset)
+        return node
+
+    def sum(self) -> Node:
+        node = self.term()
+        while self.at("+", "-"):
+            t = self.take()
+            node = Binary(t.text, node, self.term(), t.offset)
+        return node
+
+    def term(self) -> Node:
+        node = self.unary()
+        while self.at("*", "/", "%"):
+            t = self.take()
+            node = Binary(t.text, node, self.unary(), t.offset)
+        return node
+
+    def unary(self) -> Node:
+        if self.at("-", "+"):
+            t = self.take()
+            return Unary(t.text, self.unary(), t.offset)
+        return self.atom()
+
+    def atom(self) -> Node:
+        t = self.tok
+        if t.kind == "num":
+            self.take()
+            is_int = re.fullmatch(r"\d+", t.text) is not None
+            return Const(int(t.text) if is_int else float(t.text), t.offset)
+        if t.kind == "str":
+            self.take()
+            body = re.sub(r"\\(.)", r"\1", t.text[1:-1])
+            return Const(body, t.offset)
+        if t.kind == "name":
+            if t.text in ("true", "false", "null"):
+                self.take()
+                return Const({"true": True, "false": False, "null": None}[t.text], t.offset)
+            if t.text in _KEYWORDS:
+                raise ExprError(f"expected a value, found {t.text!r}", t.offset)
+            return self.ref()
+        if self.at("("):
+            self.take()
+            node = self.or_()
+            self.expect(")")
+            return node
+        found = t.text or "end of expression"
+        raise ExprError(f"expected a value, found {found!r}", t.offset)
+
+    def ref(self) -> Ref:
+        first = self.take()
+        path: list[str | int] = [first.text]
+        while True:
+            if self.at("."):
+                self.take()
+                t = self.tok
+                if t.kind != "name" or t.text in _KEYWORDS:
+                    raise ExprError(f"expected a name after '.', found {t.text or 'end'!r}", t.offset)
+                path.append(self.take().text)
+            elif self.at("["):
+                self.take()
+                neg = self.at("-") and self.take() is not None
+                t = self.tok
+                if t.kind != "num" or not t.text.isdigit():
+                    raise ExprError("an index must be an integer literal", t.offset)
+                self.take()
+                path.append(-int(t.text) if neg else int(t.text))
+                self.expect("]")
+            elif self.at("("):
+                raise ExprError("calls are not part of the expression language", self.tok.offset)
+            else:
+                break
+        if len(path) < 2:
+            raise ExprError(
+                f"{first.text!r} is not a reference: write vars.NAME or STEP_ID.OUTPUT", first.offset
+            )
+        return Ref(tuple(path), first.offset)
+
+
+def parse(src: str) -> Node:
+    """Parse an expression (the text between ``${`` and ``}``)."""
+    return _Parser(src).parse()
+
+
+def refs(node: Node) -> list[Ref]:
+    """Every reference in an expression tree, left to right."""
+    if isinstance(node, Ref):
+        return [node]
+    if isinstance(node, Unary):
+        return refs(node.operand)
+    if isinstance(node, Binary):
+        return refs(node.left) + refs(node.right)
+    return []
+
+
+# ---------------------------------------------------------------- templates
+
+
+@dataclass(frozen=True)
+class Template:
+    """A recipe string with ``${...}`` parts. ``parts`` alternates literal text and
+    ``(node, offset)`` pairs; ``whole`` is set when the string is exactly one ``${expr}``."""
+
+    parts: tuple[str | tuple[Node, int], ...]
+    whole: Node | None
+
+    def nodes(self) -> list[tuple[Node, int]]:
+        return [p for p in self.parts if isinstance(p, tuple)]
+
+
+def parse_template(text: str) -> Template | None:
+    """Split a string into literal text and expressions; ``None`` if it holds no ``${``."""
+    if "${" not in text:
+        return None
+    parts: list[str | tuple[Node, int]] = []
+    pos = 0
+    buf = ""
+    while pos < len(text):
+        if text.startswith("$${", pos):
+            buf += "${"
+            pos += 3
+            continue
+        if text.startswith("${", pos):
+            end = _closing_brace(text, pos + 2)
+            if end < 0:
+                raise ExprError("'${' without a closing '}'", pos)
+            inner = text[pos + 2 : end]
+            try:
+                node = parse(inner)
+            except ExprError as exc:
+                raise ExprError(exc.message, pos + 2 + exc.offset) from None
+            if buf:
+                parts.append(buf)
+                buf = ""
+            parts.append((node, pos + 2))
+            pos = end + 1
+            continue
+        buf += text[pos]
+        pos += 1
+    if buf:
+        parts.append(buf)
+    if not any(isinstance(p, tuple) for p in parts):
+        return None
+    whole = parts[0][0] if len(parts) == 1 and isinstance(parts[0], tuple) else None
+    return Template(tuple(parts), whole)
+
+
+def _closing_brace(text: str, start: int) -> int:
+    quote = ""
+    i = start
+    while i < len(text):
+        c = text[i]
+        if quote:
+            if c == "\\":
+                i += 1
+            elif c == quote:
+                quote = ""
+        elif c in "\"'":
+            quote = c
+        elif c == "}":
+            return i
+        i += 1
+    return -1
+
+
+# ---------------------------------------------------------------- evaluation
+
+_NUM = (int, float)
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, _NUM) and not isinstance(v, bool)
+
+
+def _kind(v: Any) -> str:
+    return {bool: "boolean", int: "number", float: "number", str: "string", list: "array",
+            tuple: "array", dict: "object", type(None): "null"}.get(type(v), type(v).__name__)
+
+
+def evaluate(node: Node, lookup: Callable[[Ref], Any]) -> Any:
+    """Evaluate with ``lookup`` resolving references; raises :class:`ExprError` on type errors
+    and division by zero."""
+    if isinstance(node, Const):
+        return node.value
+    if isinstance(node, Ref):
+        return lookup(node)
+    if isinstance(node, Unary):
+        v = evaluate(node.operand, lookup)
+        if node.op == "not":
+            if not isinstance(v, bool):
+                raise ExprError(f"'not' needs a boolean, got {_kind(v)} {v!r}", node.offset)
+            return not v
+        if not _is_num(v):
+            raise ExprError(f"unary {node.op!r} needs a number, got {_kind(v)} {v!r}", node.offset)
+        return -v if node.op == "-" else v
+    op = node.op
+    if op in ("and", "or"):
+        left = evaluate(node.left, lookup)
+        if not isinstance(left, bool):
+            raise ExprError(f"{op!r} needs booleans, got {_kind(left)} {left!r}", node.offset)
+        if (op == "and" and not left) or (op == "or" and left):
+            return left
+        right = evaluate(node.right, lookup)
+        if not isinstance(right, bool):
+            raise ExprError(f"{op!r} needs booleans, got {_kind(right)} {right!r}", node.offset)
+        return right
+    a = evaluate(node.left, lookup)
+    b = evaluate(node.right, lookup)
+    if op == "==":
+        return a == b
+    if op == "!=":
+        return a != b
+    if op in ("<", "<=", ">", ">="):
+        if not ((_is_num(a) and _is_num(b)) or (isinstance(a, str) and isinstance(b, str))):
+            raise ExprError(f"cannot compare {_kind(a)} {a!r} {op} {_kind(b)} {b!r}", node.offset)
+        return {"<": a < b, "<=": a <= b, ">": a > b, ">=": a >= b}[op]
+    if op == "+" and isinstance(a, str) and isinstance(b, str):
+        return a + b
+    if not (_is_num(a) and _is_num(b)):
+        raise ExprError(f"cannot compute {_kind(a)} {a!r} {op} {_kind(b)} {b!r}", node.offset)
+    if op in ("/", "%") and b == 0:
+        raise ExprError(f"division by zero ({a!r} {op} 0)", node.offset)
+    result = {"+": lambda: a + b, "-": lambda: a - b, "*": lambda: a * b,
+              "/": lambda: a / b, "%": lambda: math.fmod(a, b)}[op]()
+    return result
+
+
+def infer(node: Node, ref_type: Callable[[Ref], Type]) -> Type:
+    """The static type of an expression; raises :class:`ExprError` where operands cannot fit."""
+    if isinstance(node, Const):
+        v = node.value
+        return "integer" if isinstance(v, int) and not isinstance(v, bool) else _kind(v)  # type: ignore[return-value]
+    if isinstance(node, Ref):
+        return ref_type(node)
+    if isinstance(node, Unary):
+        t = infer(node.operand, ref_type)
+        if node.op == "not":
+            if t not in ("boolean", "any"):
+                raise ExprError(f"'not' needs a boolean, not {t}", node.offset)
+            return "boolean"
+        if t not in ("number", "integer", "any"):
+            raise ExprError(f"unary {node.op!r} needs a number, not {t}", node.offset)
+        return t
+    lt, rt = infer(node.left, ref_type), infer(node.right, ref_type)
+    op = node.op
+    if op in ("and", "or"):
+        for t in (lt, rt):
+            if t not in ("boolean", "any"):
+                raise ExprError(f"{op!r} needs booleans, not {t}", node.offset)
+        return "boolean"
+    if op in ("==", "!="):
+        return "boolean"
+    numeric = ("number", "integer", "any")
+    if op in ("<", "<=", ">", ">="):
+        if not ((lt in numeric and rt in numeric) or {lt, rt} <= {"string", "any"}):
+            raise ExprError(f"cannot compare {lt} {op} {rt}", node.offset)
+        return "boolean"
+    if op == "+" and {lt, rt} <= {"string", "any"} and "string" in (lt, rt):
+        return "string"
+    if lt not in numeric or rt not in numeric:
+        raise ExprError(f"cannot compute {lt} {op} {rt}", node.offset)
+    if "any" in (lt, rt):
+        return "any"
+    return "integer" if lt == rt == "integer" and op != "/" else "number"

@@ -1,0 +1,65 @@
+"""The hook specifications of microalign: the whole plugin interface, one place.
+
+A plugin is a module or object with functions marked ``@hookimpl`` and named like the specs
+below. Built-in step types, device types and observers are ordinary plugins; third-party ones
+are found through the ``microalign`` entry-point group. A function named ``microalign_*`` that
+matches no spec is refused when the plugin manager is built (a misspelled hook never goes
+silently uncalled).
+
+Registration hooks are called once, when the plugin manager is built. Lifecycle hooks are
+called by the runner, in this order for every run: ``run_started``, then per step execution
+``step_started``, any number of ``value_logged``, ``step_finished``; finally ``run_finished``
+(also after a failure or an abort). An observer that raises is reported and detached; it never
+ends the run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
+
+import pluggy
+
+if TYPE_CHECKING:
+    from microalign.engine.registry import DeviceType, StepType
+    from microalign.engine.run import RunInfo, StepInfo, StepResult
+    from microalign.engine.values import LoggedValue
+
+hookspec = pluggy.HookspecMarker("microalign")
+hookimpl = pluggy.HookimplMarker("microalign")
+
+
+@hookspec
+def microalign_register_steps(register: Callable[[StepType], None]) -> None:
+    """Register step types: call ``register(step_type)`` once per type (see ``@step``)."""
+
+
+@hookspec
+def microalign_register_devices(register: Callable[[DeviceType | type], None]) -> None:
+    """Register device types: call ``register(cls)`` once per class decorated with ``@device``."""
+
+
+@hookspec
+def microalign_run_started(run: RunInfo) -> None:
+    """A run has opened its devices and is about to run its first step."""
+
+
+@hookspec
+def microalign_step_started(run: RunInfo, step: StepInfo) -> None:
+    """A step execution starts (its parameters are resolved)."""
+
+
+@hookspec
+def microalign_value_logged(run: RunInfo, step: StepInfo, value: LoggedValue) -> None:
+    """A step logged an intermediate value (image, points, circle, vector, scalar, text, ...)."""
+
+
+@hookspec
+def microalign_step_finished(run: RunInfo, step: StepInfo, result: StepResult) -> None:
+    """A step execution ended (ok, failed, skipped, aborted or timed out)."""
+
+
+@hookspec
+def microalign_run_finished(run: RunInfo, summary: Mapping[str, Any]) -> None:
+    """The run ended and every device was stopped; ``summary`` is what ``summary.json`` holds.
+    Observers flush and close their outputs here."""

@@ -1,0 +1,75 @@
+"""Calling observers: the one place lifecycle hooks are called, through typed wrappers.
+
+Each observer's implementation is called on its own, so an observer that raises is reported
+once, detached for the rest of the run, and never ends the run or stops the others.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import pluggy
+
+from microalign.engine.run import RunInfo, StepInfo, StepResult
+from microalign.engine.values import LoggedValue
+
+__all__ = ["Observers"]
+
+_HOOKS = (
+    "microalign_run_started",
+    "microalign_step_started",
+    "microalign_value_logged",
+    "microalign_step_finished",
+    "microalign_run_finished",
+)
+Impl = tuple[str, Callable[..., Any], tuple[str, ...]]
+
+
+class Observers:
+    """The lifecycle hook implementations of a plugin manager, resolved once per run."""
+
+    def __init__(self, pm: pluggy.PluginManager, on_error: Callable[[str], None] | None = None) -> None:
+        self._impls: dict[str, list[Impl]] = {}
+        for name in _HOOKS:
+            caller = getattr(pm.hook, name)
+            # pluggy calls the last registered first; keep that order
+            self._impls[name] = [
+                (i.plugin_name, i.function, tuple(i.argnames)) for i in reversed(caller.get_hookimpls())
+            ]
+        self._detached: set[str] = set()
+        self._on_error = on_error or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
+
+    def _call(self, hook: str, kwargs: dict[str, Any]) -> None:
+        for plugin, fn, argnames in self._impls[hook]:
+            if plugin in self._detached:
+                continue
+            try:
+                fn(*[kwargs[a] for a in argnames])
+            except Exception as exc:  # an observer must never end the run
+                self._detached.add(plugin)
+                self._on_error(
+                    f"observer {plugin!r} failed in {hook} ({type(exc).__name__}: {exc}); "
+                    "it is detached for the rest of the run"
+                )
+
+    def run_started(self, run: RunInfo) -> None:
+        self._call("microalign_run_started", {"run": run})
+
+    def step_started(self, run: RunInfo, step: StepInfo) -> None:
+        self._call("microalign_step_started", {"run": run, "step": step})
+
+    def value_logged(self, run: RunInfo, step: StepInfo, value: LoggedValue) -> None:
+        self._call("microalign_value_logged", {"run": run, "step": step, "value": value})
+
+    def step_finished(self, run: RunInfo, step: StepInfo, result: StepResult) -> None:
+        self._call("microalign_step_finished", {"run": run, "step": step, "result": result})
+
+    def run_finished(self, run: RunInfo, summary: Mapping[str, Any]) -> None:
+        self._call("microalign_run_finished", {"run": run, "summary": summary})
+
+    @property
+    def wants_values(self) -> bool:
+        """Whether any observer listens to logged values (else logging is nearly free)."""
+        return bool(self._impls["microalign_value_logged"])

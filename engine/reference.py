@@ -1,0 +1,119 @@
+"""What the registered plugins offer, from the same models that validate recipes: the
+``plugins`` listing and the recipes' JSON Schema (``schema``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel
+from pydantic.json_schema import models_json_schema
+
+from microalign.engine.recipe import Recipe
+from microalign.engine.registry import Registry, device_refs
+
+__all__ = ["describe_plugins", "format_plugins", "recipe_schema"]
+
+
+def _fields(model: type[BaseModel]) -> list[dict[str, Any]]:
+    schema = model.model_json_schema()
+    props = schema.get("properties", {})
+    required = set(schema.get("required", []))
+    refs = dict(device_refs(model))
+    out = []
+    for name, info in model.model_fields.items():
+        key = info.alias or name
+        prop = props.get(key, {})
+        entry: dict[str, Any] = {
+            "name": key,
+            "type": _type_text(prop, schema.get("$defs", {})),
+            "required": key in required,
+            "description": info.description or "",
+        }
+        if key not in required:
+            entry["default"] = prop.get("default")
+        if name in refs:
+            entry["device"] = refs[name].kind.__name__
+        out.append(entry)
+    return out
+
+
+def _type_text(prop: dict[str, Any], defs: dict[str, Any]) -> str:
+    if "$ref" in prop:
+        return prop["$ref"].rsplit("/", 1)[-1]
+    if "anyOf" in prop:
+        return " | ".join(_type_text(p, defs) for p in prop["anyOf"])
+    if "enum" in prop:
+        return " | ".join(repr(v) for v in prop["enum"])
+    if "const" in prop:
+        return repr(prop["const"])
+    t = prop.get("type", "any")
+    if t == "array":
+        if "prefixItems" in prop:
+            return "[" + ", ".join(_type_text(p, defs) for p in prop["prefixItems"]) + "]"
+        return f"list[{_type_text(prop.get('items', {}), defs)}]"
+    return str(t)
+
+
+def describe_plugins(registry: Registry) -> dict[str, Any]:
+    """Every step and device type with its parameters (and a step's outputs)."""
+    return {
+        "steps": [
+            {"name": s.name, "plugin": s.plugin, "description": s.description,
+             "params": _fields(s.params), "outputs": _fields(s.outputs)}
+            for s in sorted(registry.steps.values(), key=lambda s: s.name)
+        ],
+        "devices": [
+            {"name": d.name, "plugin": d.plugin, "description": d.description,
+             "simulated": d.simulated, "params": _fields(d.params)}
+            for d in sorted(registry.devices.values(), key=lambda d: d.name)
+        ],
+    }
+
+
+def format_plugins(info: dict[str, Any]) -> str:
+    lines: list[str] = []
+    for section, title in (("steps", "Step types"), ("devices", "Device types")):
+        lines.append(f"{title}:")
+        for entry in info[section]:
+            sim = " (simulated)" if entry.get("simulated") else ""
+            lines.append(f"\n  {entry['name']}{sim}  [{entry['plugin']}]")
+            if entry["description"]:
+                lines.append(f"    {entry['description']}")
+            for group in ("params", "outputs"):
+                fields = entry.get(group)
+                if not fields:
+                    continue
+                lines.append(f"    {group}:")
+                for f in fields:
+                    default = "" if f["required"] else f" = {f.get('default')!r}"
+                    dev = f" (device: {f['device']})" if "device" in f else ""
+                    lines.append(f"      {f['name']}: {f['type']}{default}{dev}  {f['description']}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def recipe_schema(registry: Registry) -> dict[str, Any]:
+    """The JSON Schema of a recipe, with each step's and device's ``with:`` checked against its
+    type's Params by ``if use == T then with: Params(T)``."""
+    steps = sorted(registry.steps.values(), key=lambda s: s.name)
+    devices = sorted(registry.devices.values(), key=lambda d: d.name)
+    models: list[tuple[type[BaseModel], str]] = [(Recipe, "validation")]
+    models += [(s.params, "validation") for s in steps] + [(d.params, "validation") for d in devices]
+    refs, schema = models_json_schema(models, title="microalign recipe")
+    defs = schema["$defs"]
+
+    def rules(kinds: list[Any]) -> list[dict[str, Any]]:
+        return [
+            {"if": {"properties": {"use": {"const": k.name}}, "required": ["use"]},
+             "then": {"properties": {"with": refs[(k.params, "validation")]}}}
+            for k in kinds
+        ]
+
+    defs["Step"]["allOf"] = rules(steps)
+    defs["Step"]["properties"]["use"]["enum"] = [s.name for s in steps]
+    for name in ("DeviceSpec", "DeviceFake"):
+        defs[name]["allOf"] = rules(devices)
+    root = dict(refs[(Recipe, "validation")])
+    out = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "microalign recipe",
+           **defs[root["$ref"].rsplit("/", 1)[-1]], "$defs": defs}
+    return out

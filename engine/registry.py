@@ -1,0 +1,153 @@
+"""Step and device types, and the registry plugins fill through the register hooks.
+
+A step type is a name, a ``Params`` model, an ``Outputs`` model and a run function; a device
+type is a name, a ``Params`` model and a class constructed as ``cls(params, ctx)``. Both are
+usually declared with the :func:`step` and :func:`device` decorators::
+
+    class Params(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        camera: Annotated[str, DeviceRef(Camera)] = Field(description="Camera to grab from.")
+
+    @step("grab", params=Params, outputs=Outputs)
+    def grab(ctx: StepContext, params: Params) -> Outputs:
+        '''Grab one frame.'''
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, TypeVar
+
+from microalign.engine.errors import PluginError
+
+if TYPE_CHECKING:
+    from pydantic import BaseModel
+
+    from microalign.engine.context import StepContext
+
+__all__ = ["DeviceRef", "DeviceType", "Registry", "StepType", "device", "device_refs", "step"]
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class DeviceRef:
+    """Marks a ``str`` parameter as the name of a device that must provide ``kind``.
+
+    ``kind`` is a Protocol from :mod:`microalign.engine.protocols` or a concrete device class
+    (a simulated camera needing its ``sim.bench``). Use it as ``Annotated[str, DeviceRef(Camera)]``;
+    ``validate`` checks that the named device exists and provides ``kind``.
+    """
+
+    kind: type
+
+
+@dataclass(frozen=True)
+class StepType:
+    """A registered step type."""
+
+    name: str
+    params: type[BaseModel]
+    outputs: type[BaseModel]
+    run: Callable[[StepContext, Any], BaseModel]
+    description: str
+    plugin: str = ""
+
+
+@dataclass(frozen=True)
+class DeviceType:
+    """A registered device type; ``cls(params, ctx)`` builds one."""
+
+    name: str
+    cls: type
+    params: type[BaseModel]
+    description: str
+    plugin: str = ""
+    simulated: bool = False
+    """A simulated device: usable by --dry-run as it is (no ``fake:`` needed)."""
+
+    def provides(self, kind: type) -> bool:
+        """Whether instances satisfy ``kind`` (a Protocol or a class)."""
+        try:
+            return issubclass(self.cls, kind)
+        except TypeError:  # a Protocol with data members: not used in protocols.py
+            return False
+
+
+def device_refs(model: type[BaseModel]) -> Iterator[tuple[str, DeviceRef]]:
+    """The ``(field name, DeviceRef)`` pairs of a Params model."""
+    for fname, info in model.model_fields.items():
+        for meta in info.metadata:
+            if isinstance(meta, DeviceRef):
+                yield fname, meta
+
+
+def _first_line(obj: object) -> str:
+    doc = inspect.getdoc(obj) or ""
+    return doc.strip().splitlines()[0] if doc.strip() else ""
+
+
+def step(
+    name: str, *, params: type[BaseModel], outputs: type[BaseModel]
+) -> Callable[[Callable[..., Any]], StepType]:
+    """Declare a step type; the decorated function's docstring is its description."""
+
+    def wrap(fn: Callable[..., Any]) -> StepType:
+        return StepType(name, params, outputs, fn, _first_line(fn), fn.__module__)
+
+    return wrap
+
+
+def device(
+    name: str, *, params: type[BaseModel], simulated: bool = False
+) -> Callable[[type[T]], type[T]]:
+    """Declare a device class; it stays a class (``cls(params, ctx)``) and gains ``device_type``.
+    ``simulated=True`` marks a device that dry runs may use as it is."""
+
+    def wrap(cls: type[T]) -> type[T]:
+        kind = DeviceType(name, cls, params, _first_line(cls), cls.__module__, simulated)
+        cls.device_type = kind  # type: ignore[attr-defined]
+        return cls
+
+    return wrap
+
+
+@dataclass
+class Registry:
+    """Every step and device type known to a plugin manager."""
+
+    steps: dict[str, StepType] = field(default_factory=dict)
+    devices: dict[str, DeviceType] = field(default_factory=dict)
+
+    def register_step(self, kind: StepType, plugin: str = "") -> None:
+        """Add a step type; a name registered twice is a :class:`PluginError`."""
+        if not isinstance(kind, StepType):
+            raise PluginError(
+                f"plugin {plugin!r} registered {kind!r} as a step: expected a StepType "
+                "(decorate the run function with @step(...))"
+            )
+        old = self.steps.get(kind.name)
+        if old is not None:
+            raise PluginError(
+                f"step type {kind.name!r} is registered twice: by {old.plugin!r} and {kind.plugin or plugin!r}"
+            )
+        self.steps[kind.name] = kind
+
+    def register_device(self, kind: DeviceType | type, plugin: str = "") -> None:
+        """Add a device type (a :class:`DeviceType` or a class decorated with @device)."""
+        resolved = getattr(kind, "device_type", kind)
+        if not isinstance(resolved, DeviceType):
+            raise PluginError(
+                f"plugin {plugin!r} registered {kind!r} as a device: expected a class decorated "
+                "with @device(...) or a DeviceType"
+            )
+        old = self.devices.get(resolved.name)
+        if old is not None:
+            raise PluginError(
+                f"device type {resolved.name!r} is registered twice: by {old.plugin!r} and "
+                f"{resolved.plugin or plugin!r}"
+            )
+        self.devices[resolved.name] = resolved
+

@@ -1,0 +1,63 @@
+"""What observers are told about a run: frozen records passed to the lifecycle hooks."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+__all__ = ["RecordingOptions", "RunInfo", "RunStatus", "StepInfo", "StepResult", "StepStatus"]
+
+StepStatus = Literal["ok", "failed", "skipped", "aborted", "timeout"]
+RunStatus = Literal["running", "succeeded", "failed", "aborted"]
+
+
+@dataclass(frozen=True)
+class RecordingOptions:
+    """How the Rerun recorder records a run."""
+
+    enabled: bool = True
+    """Write ``run.rrd`` at all (benchmarks turn it off)."""
+    viewer: bool = False
+    """Also spawn a live viewer."""
+    connect_url: str | None = None
+    """Also stream to a running viewer at this gRPC URL."""
+    image_codec: Literal["lossless", "jpeg"] = "lossless"
+    """Images lossless (default) or JPEG-compressed to save space."""
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """A run, as observers see it."""
+
+    run_id: str
+    recipe_name: str
+    run_dir: Path
+    dry_run: bool
+    started_wall: float
+    recording: RecordingOptions = field(default_factory=RecordingOptions)
+    cameras: tuple[str, ...] = ()
+    """Names of the recipe's camera devices (for the recorder's layout)."""
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """One execution of a step (a step inside a ``repeat`` executes once per iteration)."""
+
+    id: str
+    use: str
+    seq: int
+    """Position of this execution in the run (0, 1, 2, ...): the ``step`` timeline."""
+    iteration: tuple[int, ...] = ()
+    """Iteration number of each enclosing ``repeat`` (outermost first, from 1)."""
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """How a step execution ended."""
+
+    status: StepStatus
+    duration_s: float
+    outputs: Mapping[str, Any] = field(default_factory=dict)
+    error: str | None = None

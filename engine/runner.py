@@ -1,0 +1,451 @@
+"""Running a compiled recipe: devices, steps in order, ``when``, ``repeat``, timeouts, signals.
+
+However a run ends (success, a failing step, an exception inside a step, SIGINT or SIGTERM),
+every device gets ``stop()`` then ``close()``, ``summary.json`` is written, observers get
+``run_finished`` and ``events.jsonl`` ends with the final status.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+import time
+import traceback
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from microalign.engine import expr
+from microalign.engine.check import Compiled, CompiledDevice, CompiledRepeat, CompiledStep
+from microalign.engine.clock import Clock, RealClock
+from microalign.engine.context import DeviceContext, StepContext, StepLogger
+from microalign.engine.diagnostics import Diagnostics, RecipeError
+from microalign.engine.errors import (
+    DeviceError,
+    MeasurementError,
+    MicroalignError,
+    PluginError,
+    RunAborted,
+    StepTimeout,
+)
+from microalign.engine.located_errors import report_validation
+from microalign.engine.observe import Observers
+from microalign.engine.protocols import Camera, GroundTruth
+from microalign.engine.record import RunRecord, jsonable, new_run_dir
+from microalign.engine.registry import device_refs
+from microalign.engine.run import RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
+from microalign.engine.values import LoggedValue
+
+__all__ = ["RunResult", "Runner"]
+
+
+@dataclass
+class RunResult:
+    """How a run ended; ``summary`` is what ``summary.json`` holds."""
+
+    run_dir: Path
+    status: RunStatus
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+class _StepFailed(Exception):
+    """Internal: a step failed; the error is already recorded."""
+
+
+class Runner:
+    """Runs one compiled recipe once."""
+
+    def __init__(
+        self,
+        compiled: Compiled,
+        observers: Observers,
+        *,
+        dry_run: bool,
+        logs_dir: Path,
+        clock: Clock | None = None,
+        recording: RecordingOptions | None = None,
+        recipe_dir: Path | None = None,
+    ) -> None:
+        self.c = compiled
+        self.obs = observers
+        self.dry_run = dry_run
+        self.clock = clock or RealClock()
+        self.recipe_dir = recipe_dir or Path.cwd()
+        self.logs_dir = logs_dir
+        self.recording = recording or RecordingOptions()
+        self.outputs: dict[str, dict[str, Any]] = {}
+        self.step_status: dict[str, str] = {}
+        self.devices: dict[str, object] = {}
+        self.seq = 0
+        self.aborted = False
+        self.error: dict[str, Any] | None = None
+        self.loops: dict[str, dict[str, Any]] = {}
+
+    # ------------------------------------------------------------------ entry point
+    def run(self) -> RunResult:
+        name = self.c.recipe.name
+        run_id, run_dir = new_run_dir(self.logs_dir, name, self.clock.wall())
+        self.record = RunRecord(run_dir)
+        specs = self.c.devices["fake" if self.dry_run else "real"]
+        cameras = tuple(n for n, d in specs.items() if d.kind.provides(Camera))
+        self.info = RunInfo(run_id, name, run_dir, self.dry_run, self.clock.wall(), self.recording, cameras)
+        self.record.write_recipe(self.c.source.data)
+        self.record.event("run_created", run_id=run_id, recipe=name, dry_run=self.dry_run,
+                          file=self.c.source.file)
+        t0 = time.perf_counter()
+        status: RunStatus = "failed"
+        truth_initial: dict[str, Any] = {}
+        started = False
+        with _signals(self):
+            try:
+                self.open_devices(specs)
+                truth_initial = self.truth()
+                self.obs.run_started(self.info)
+                started = True
+                self.record.event("run_started")
+                self.run_items(self.c.steps, ())
+                status = "succeeded"
+            except (KeyboardInterrupt, RunAborted):
+                status = "aborted"
+                self.error = self.error or {"kind": "aborted", "message": "run aborted (SIGINT)"}
+            except _StepFailed:
+                status = "failed"
+            except MicroalignError as exc:
+                status = "failed"
+                self.error = self.error or {"kind": type(exc).__name__, "message": str(exc)}
+            finally:
+                with _no_interrupts():
+                    summary = self.finish(status, truth_initial, time.perf_counter() - t0, started)
+        return RunResult(run_dir, summary["status"], summary)
+
+    # ------------------------------------------------------------------ devices
+    def open_devices(self, specs: Mapping[str, CompiledDevice]) -> None:
+        missing = [n for n, s in self.c.recipe.devices.items() if n not in specs and (self.dry_run or s.use)]
+        if missing and self.dry_run:
+            raise MicroalignError(
+                "cannot dry-run: device(s) " + ", ".join(repr(m) for m in missing)
+                + " have no 'fake:' and are not simulated"
+            )
+        for name in _device_order(specs):
+            spec = specs[name]
+            ctx = DeviceContext(name, self.devices, self.clock, self.recipe_dir)
+            try:
+                dev = spec.kind.cls(spec.params, ctx)
+                self.devices[name] = dev
+                dev.open()
+            except MicroalignError:
+                raise
+            except Exception as exc:
+                raise DeviceError(name, "open", None, f"{type(exc).__name__}: {exc}") from exc
+            self.record.event("device_opened", device=name, type=spec.kind.name)
+
+    def truth(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name, dev in self.devices.items():
+            if isinstance(dev, GroundTruth):
+                try:
+                    out[name] = jsonable(dev.truth())
+                except Exception as exc:  # truth is for the record; never fail a run on it
+                    out[name] = {"error": f"{type(exc).__name__}: {exc}"}
+        return out
+
+    def stop_devices(self) -> list[str]:
+        problems: list[str] = []
+        for name, dev in reversed(list(self.devices.items())):
+            for action in ("stop", "close"):
+                try:
+                    getattr(dev, action)()
+                except Exception as exc:  # every device must get stop() and close()
+                    problems.append(f"{name}.{action}(): {type(exc).__name__}: {exc}")
+            self.record.event("device_closed", device=name)
+        return problems
+
+    # ------------------------------------------------------------------ steps
+    def run_items(self, items: tuple[CompiledStep | CompiledRepeat, ...], iteration: tuple[int, ...]) -> None:
+        for item in items:
+            if isinstance(item, CompiledRepeat):
+                self.run_repeat(item, iteration)
+            else:
+                self.run_step(item, iteration)
+
+    def condition(self, cond: expr.Template | bool | None, path: tuple[Any, ...]) -> bool:
+        if cond is None or isinstance(cond, bool):
+            return cond is not False
+        value = self.evaluate(cond, path)
+        if not isinstance(value, bool):
+            raise self.located(path, f"condition gave {value!r}, not true or false")
+        return value
+
+    def run_repeat(self, loop: CompiledRepeat, iteration: tuple[int, ...]) -> None:
+        if not self.condition(loop.when, (*loop.path, "when")):
+            self.record.event("repeat_skipped", id=loop.id)
+            return
+        converged = False
+        k = 0
+        for k in range(1, loop.max + 1):
+            self.record.event("iteration_started", id=loop.id, iteration=k)
+            self.run_items(loop.body, (*iteration, k))
+            if self.condition(loop.until, (*loop.path, "repeat", "until")):
+                converged = True
+                break
+        self.record.event("repeat_finished", id=loop.id, iterations=k, converged=converged)
+        if loop.id is not None:
+            self.outputs[loop.id] = {"iterations": k, "converged": converged}
+            self.loops[loop.id] = self.outputs[loop.id]
+        if not converged:
+            msg = f"repeat {loop.id or ''} reached max={loop.max} without its 'until' holding"
+            self.record.event("warning", message=msg)
+            if loop.fail_if_not_converged:
+                self.error = {"kind": "MeasurementError", "message": msg}
+                raise _StepFailed
+
+    def run_step(self, step: CompiledStep, iteration: tuple[int, ...]) -> None:
+        info = StepInfo(step.id, step.kind.name, self.seq, iteration)
+        self.seq += 1
+        if not self.condition(step.when, (*step.path, "when")):
+            self.outputs.pop(step.id, None)
+            self.step_status[step.id] = "skipped"
+            self.record.event("step_skipped", step=step.id, seq=info.seq)
+            self.obs.step_finished(self.info, info, StepResult("skipped", 0.0))
+            return
+        params = step.static_params if step.static_params is not None else self.params(step)
+        deadline = self.clock.monotonic() + step.timeout_s if step.timeout_s else None
+        ctx = StepContext(info, self.devices, self.clock, StepLogger(lambda v: self.logged(info, v)),
+                          self.recipe_dir, self.c.calibration, deadline, lambda: self.aborted)
+        self.record.event("step_started", step=step.id, use=step.kind.name, seq=info.seq, iteration=list(iteration))
+        self.obs.step_started(self.info, info)
+        t0 = time.perf_counter()
+        try:
+            with _alarm(step.timeout_s, step.id):
+                result = step.kind.run(ctx, params)
+            if not isinstance(result, step.kind.outputs):
+                raise PluginError(
+                    f"step type {step.kind.name!r} ({step.kind.plugin}) returned "
+                    f"{type(result).__name__}, not its Outputs model {step.kind.outputs.__name__}"
+                )
+        except BaseException as exc:
+            self.step_failed(step, info, exc, time.perf_counter() - t0)
+            raise
+        duration = time.perf_counter() - t0
+        outputs = result.model_dump()
+        self.outputs[step.id] = outputs
+        self.step_status[step.id] = "ok"
+        self.record.event("step_finished", step=step.id, seq=info.seq, status="ok",
+                          duration_s=round(duration, 6), outputs=outputs)
+        self.obs.step_finished(self.info, info, StepResult("ok", duration, outputs))
+
+    def step_failed(self, step: CompiledStep, info: StepInfo, exc: BaseException, duration: float) -> None:
+        status = "failed"
+        if isinstance(exc, (KeyboardInterrupt, RunAborted)):
+            status, message = "aborted", f"step {step.id!r} interrupted: run aborted"
+        elif isinstance(exc, StepTimeout):
+            status, message = "timeout", f"step {step.id!r} ran over its timeout_s={step.timeout_s}"
+        elif isinstance(exc, (DeviceError, MeasurementError, RecipeError, MicroalignError)):
+            message = f"step {step.id!r} ({step.kind.name}): {exc}"
+        else:
+            message = (f"step {step.id!r} ({step.kind.name}): internal error in plugin "
+                       f"{step.kind.plugin!r}: {type(exc).__name__}: {exc}")
+        tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+        self.step_status[step.id] = status
+        self.error = {"kind": type(exc).__name__, "message": message, "step": step.id}
+        self.record.event("step_finished", step=step.id, seq=info.seq, status=status,
+                          duration_s=round(duration, 6), error=message, traceback=tb)
+        self.obs.step_finished(self.info, info, StepResult(status, duration, {}, message))  # type: ignore[arg-type]
+        if isinstance(exc, (KeyboardInterrupt, RunAborted)):
+            return
+        raise _StepFailed from exc
+
+    def logged(self, info: StepInfo, value: LoggedValue) -> None:
+        self.record.event("value", step=info.id, seq=info.seq, kind=type(value).__name__, value=_brief(value))
+        self.obs.value_logged(self.info, info, value)
+
+    # ------------------------------------------------------------------ references
+    def located(self, path: tuple[Any, ...], message: str) -> RecipeError:
+        return self.c.source.error(path, message)
+
+    def lookup(self, ref: expr.Ref) -> Any:
+        head, rest = ref.path[0], ref.path[1:]
+        if head == "vars":
+            value: Any = self.c.recipe.vars
+        elif head in self.outputs:
+            value = self.outputs[head]
+        else:
+            why = self.step_status.get(str(head), "has not run")
+            raise expr.ExprError(f"${{{ref.text}}} has no value: step {head!r} {why}", ref.offset)
+        for part in rest:
+            try:
+                value = value[part]
+            except (KeyError, IndexError, TypeError):
+                raise expr.ExprError(f"${{{ref.text}}}: no element {part!r}", ref.offset) from None
+        return value
+
+    def evaluate(self, t: expr.Template, path: tuple[Any, ...]) -> Any:
+        try:
+            if t.whole is not None:
+                return expr.evaluate(t.whole, self.lookup)
+            return "".join(p if isinstance(p, str) else _fmt(expr.evaluate(p[0], self.lookup)) for p in t.parts)
+        except expr.ExprError as exc:
+            raise self.located(path, exc.message) from None
+
+    def params(self, step: CompiledStep) -> BaseModel:
+        def subst(v: Any, p: tuple[Any, ...]) -> Any:
+            if isinstance(v, expr.Template):
+                return self.evaluate(v, p)
+            if isinstance(v, dict):
+                return {k: subst(x, (*p, k)) for k, x in v.items()}
+            if isinstance(v, list):
+                return [subst(x, (*p, i)) for i, x in enumerate(v)]
+            return v
+
+        base = (*step.path, "with")
+        resolved = subst(step.with_, base)
+        try:
+            return step.kind.params.model_validate(resolved)
+        except ValidationError as exc:
+            diag = Diagnostics()
+            report_validation(exc, resolved, base, self.c.source, diag,
+                              what=f"step {step.id!r} ({step.kind.name}), references resolved")
+            raise RecipeError.many(diag.problems) from None
+
+    # ------------------------------------------------------------------ the end
+    def finish(self, status: RunStatus, truth_initial: dict[str, Any], duration: float, started: bool) -> dict[str, Any]:
+        problems = self.stop_devices()
+        if problems:
+            self.record.event("warning", message="stopping devices: " + "; ".join(problems))
+        outputs: dict[str, Any] = {}
+        for name, value in self.c.outputs.items():
+            try:
+                outputs[name] = self.evaluate(value, ("outputs", name)) if isinstance(value, expr.Template) else value
+            except RecipeError as exc:
+                outputs[name] = None
+                if status == "succeeded":
+                    self.record.event("warning", message=str(exc))
+        truth_final = self.truth()
+        summary: dict[str, Any] = {
+            "run_id": self.info.run_id,
+            "recipe": self.c.recipe.name,
+            "recipe_file": self.c.source.file,
+            "run_dir": str(self.info.run_dir),
+            "status": status,
+            "dry_run": self.dry_run,
+            "started_wall": self.info.started_wall,
+            "duration_s": round(duration, 6),
+            "steps_executed": self.seq,
+            "outputs": outputs,
+            "steps": self.outputs,
+            "error": self.error,
+            "device_problems": problems,
+        }
+        if truth_initial or truth_final:
+            summary["truth"] = _merge_truth(truth_initial, truth_final)
+        summary = jsonable(summary)
+        self.record.write_summary(summary)
+        if started:
+            self.obs.run_finished(self.info, summary)
+        self.record.event("run_finished", status=status, error=self.error)
+        self.record.close()
+        return summary
+
+
+def _merge_truth(initial: dict[str, Any], final: dict[str, Any]) -> dict[str, Any]:
+    """Flatten the devices' truth: with one simulated world (the usual case) its keys are the
+    truth; the world reports its own initial and final state."""
+    merged = final or initial
+    if len(merged) == 1:
+        return dict(next(iter(merged.values())))
+    return merged
+
+
+def _device_order(specs: Mapping[str, CompiledDevice]) -> list[str]:
+    """Recipe order, except that a device comes after the devices its params name."""
+    order: list[str] = []
+    visiting: set[str] = set()
+
+    def visit(name: str) -> None:
+        if name in order or name not in specs:
+            return
+        if name in visiting:
+            raise MicroalignError(f"devices refer to each other in a cycle through {name!r}")
+        visiting.add(name)
+        for fname, _ in device_refs(specs[name].kind.params):
+            visit(getattr(specs[name].params, fname))
+        visiting.discard(name)
+        order.append(name)
+
+    for name in specs:
+        visit(name)
+    return order
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _brief(value: LoggedValue) -> dict[str, Any]:
+    """What events.jsonl keeps of a logged value: everything but pixel data."""
+    out: dict[str, Any] = {}
+    for name in value.__dataclass_fields__:
+        v = getattr(value, name)
+        if name == "image":
+            out["shape"] = list(getattr(v, "shape", ()))
+            out["dtype"] = str(getattr(v, "dtype", type(v).__name__))
+        else:
+            out[name] = v
+    return out
+
+
+@contextlib.contextmanager
+def _alarm(timeout_s: float | None, step_id: str) -> Iterator[None]:
+    """Interrupt the step after ``timeout_s`` of wall time (main thread only; elsewhere the
+    step's cooperative ``check_cancelled()`` enforces it on the run's clock)."""
+    if not timeout_s or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def fire(_sig: int, _frame: Any) -> None:
+        raise StepTimeout(f"step {step_id!r} ran over its timeout_s={timeout_s}")
+
+    old = signal.signal(signal.SIGALRM, fire)
+    signal.setitimer(signal.ITIMER_REAL, timeout_s)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+@contextlib.contextmanager
+def _signals(runner: Runner) -> Iterator[None]:
+    """SIGTERM aborts like SIGINT (KeyboardInterrupt) does."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def term(_sig: int, _frame: Any) -> None:
+        runner.aborted = True
+        raise RunAborted("run aborted (SIGTERM)")
+
+    old = signal.signal(signal.SIGTERM, term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+@contextlib.contextmanager
+def _no_interrupts() -> Iterator[None]:
+    """Clean-up must finish: a second Ctrl-C while devices stop is ignored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    old_term = signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
