@@ -240,7 +240,10 @@ def _yaml_problem(file: str, exc: yaml.YAMLError) -> RecipeError:
     line, col = (mark.line + 1, mark.column + 1) if mark is not None else (1, 1)
     problem = getattr(exc, "problem", None) or str(exc)
     context = getattr(exc, "context", None)
-    message = f"invalid YAML: {problem}" + (f" ({context})" if context else "")
+    if context and not context.startswith("while"):
+        message = f"invalid YAML: {context}, {problem}"  # "expected a single document, but found ..."
+    else:
+        message = f"invalid YAML: {problem}" + (f" ({context})" if context else "")
     return RecipeError(file, line, col, message)
 
 
