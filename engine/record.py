@@ -64,6 +64,13 @@ def jsonable(value: Any) -> Any:
     return repr(value)
 
 
+def _default(value: Any) -> Any:
+    converted = jsonable(value)
+    if converted is value or (isinstance(converted, str) and not isinstance(value, (str, Path))):
+        return repr(value)
+    return converted
+
+
 class RunRecord:
     """Writes a run's folder. Every method is safe to call after a failure."""
 
@@ -72,8 +79,13 @@ class RunRecord:
         self._events: IO[str] | None = open(run_dir / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._t0 = time.perf_counter()
 
-    def write_recipe(self, data: Any) -> None:
-        text = yaml.safe_dump(jsonable(data), sort_keys=False, allow_unicode=True)
+    def write_recipe(self, data: Any, source_text: str | None = None) -> None:
+        """The recipe as run: the source itself (comments kept) when nothing was overridden."""
+        if source_text is not None:
+            (self.dir / "recipe.resolved.yaml").write_text(source_text, encoding="utf-8")
+            return
+        dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)  # libyaml when present: 10x faster
+        text = yaml.dump(jsonable(data), Dumper=dumper, sort_keys=False, allow_unicode=True)
         (self.dir / "recipe.resolved.yaml").write_text(text, encoding="utf-8")
 
     def event(self, event: str, **fields: Any) -> None:
@@ -81,7 +93,11 @@ class RunRecord:
         if self._events is None:
             return
         obj = {"t_s": round(time.perf_counter() - self._t0, 6), "event": event, **fields}
-        self._events.write(json.dumps(jsonable(obj), separators=(",", ":")) + "\n")
+        try:  # fast path: plain data
+            line = json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_default)
+        except ValueError:  # NaN or infinity somewhere: spell them as strings
+            line = json.dumps(jsonable(obj), separators=(",", ":"))
+        self._events.write(line + "\n")
         self._events.flush()
 
     def write_summary(self, summary: Mapping[str, Any]) -> None:

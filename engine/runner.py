@@ -93,7 +93,8 @@ class Runner:
         specs = self.c.devices["fake" if self.dry_run else "real"]
         cameras = tuple(n for n, d in specs.items() if d.kind.provides(Camera))
         self.info = RunInfo(run_id, name, run_dir, self.dry_run, self.clock.wall(), self.recording, cameras)
-        self.record.write_recipe(self.c.source.data)
+        src = self.c.source
+        self.record.write_recipe(src.data, None if src.overrides else _read_text(src.file))
         self.record.event("run_created", run_id=run_id, recipe=name, dry_run=self.dry_run,
                           file=self.c.source.file)
         t0 = time.perf_counter()
@@ -349,6 +350,13 @@ class Runner:
         self.record.event("run_finished", status=status, error=self.error)
         self.record.close()
         return summary
+
+
+def _read_text(path: str) -> str | None:
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return None
 
 
 def _merge_truth(initial: dict[str, Any], final: dict[str, Any]) -> dict[str, Any]:

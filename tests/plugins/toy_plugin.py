@@ -22,7 +22,7 @@ from microalign.engine import (
     hookimpl,
     step,
 )
-from microalign.engine.protocols import Frame, FocusStage
+from microalign.engine.protocols import FocusStage, Frame
 
 
 class _M(BaseModel):

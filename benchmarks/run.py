@@ -1,0 +1,140 @@
+"""`make bench`: speed and accuracy figures, printed and written to logs/bench.json.
+
+Timings compared with each other are measured side by side in this one process (interleaved
+rounds, best of several), so machine noise affects both sides alike.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+N_STEPS = 10_000
+
+
+def _recipe(path: Path, use: str, n: int) -> Path:
+    lines = [f"name: bench-{use}", "steps:"]
+    lines += [f"  - {{id: s{i}, use: {use}}}" for i in range(n)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def engine_overhead() -> dict[str, float]:
+    from bench_plugin import measure, noop
+
+    from microalign.engine.context import StepContext, StepLogger
+    from microalign.engine.load import load_recipe
+    from microalign.engine.observe import Observers
+    from microalign.engine.plugins import load_plugins
+    from microalign.engine.run import RecordingOptions, StepInfo
+    from microalign.engine.runner import Runner
+
+    plugins = load_plugins(["bench_plugin"])
+    tmp = Path(tempfile.mkdtemp(prefix="microalign-bench-"))
+
+    def engine(use: str, n: int) -> float:
+        compiled = load_recipe(_recipe(tmp / f"{use}.yaml", use, n), plugins.registry)
+        runner = Runner(compiled, Observers(plugins.pm), dry_run=True, logs_dir=tmp / "logs",
+                        recording=RecordingOptions(enabled=False))
+        t0 = time.perf_counter()
+        result = runner.run()
+        elapsed = time.perf_counter() - t0
+        if result.status != "succeeded":
+            raise RuntimeError(f"benchmark run failed: {result.summary['error']}")
+        return elapsed
+
+    def plain(kind, n: int) -> float:
+        ctx = StepContext(StepInfo("s", kind.name, 0), {}, None, StepLogger(lambda v: None), tmp)  # type: ignore[arg-type]
+        params = kind.params()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            kind.run(ctx, params)
+        return time.perf_counter() - t0
+
+    rounds = 3
+    e_noop, p_noop, e_meas, p_meas = [], [], [], []
+    n_meas = 2_000
+    for _ in range(rounds):
+        e_noop.append(engine("bench.noop", N_STEPS))
+        p_noop.append(plain(noop, N_STEPS))
+        e_meas.append(engine("bench.measure", n_meas))
+        p_meas.append(plain(measure, n_meas))
+    overhead_us = (min(e_noop) - min(p_noop)) / N_STEPS * 1e6
+    return {
+        "engine_overhead_us_per_step": round(overhead_us, 2),
+        "engine_ratio_vs_plain": round(min(e_meas) / min(p_meas), 4),
+        "engine_measure_step_ms": round(min(p_meas) / n_meas * 1e3, 3),
+    }
+
+
+def cli_help() -> dict[str, float]:
+    exe = Path(sys.executable).parent / "microalign"
+    times = []
+    for _ in range(10):
+        t0 = time.perf_counter()
+        subprocess.run([str(exe), "--help"], check=True, capture_output=True)
+        times.append(time.perf_counter() - t0)
+    return {"cli_help_s": round(statistics.median(times), 4)}
+
+
+def render() -> dict[str, float]:
+    try:
+        from bench_sim import bench_render
+    except ImportError:
+        return {}
+    return bench_render()
+
+
+TARGETS = {
+    "engine_overhead_us_per_step": ("<=", 50.0),
+    "engine_ratio_vs_plain": ("<=", 1.05),
+    "cli_help_s": ("<=", 0.15),
+    "render_ms_per_frame": ("<=", 30.0),
+}
+
+
+def main() -> int:
+    figures: dict[str, object] = {}
+    for part in (engine_overhead, cli_help, render):
+        print(f"bench: {part.__name__} ...", file=sys.stderr, flush=True)
+        figures.update(part())
+    versions = {}
+    for dist in ("microalign", "pydantic", "pluggy", "numpy", "opencv-python-headless", "rerun-sdk"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
+    figures["machine"] = {"cores": os.cpu_count(), "python": platform.python_version(),
+                          "platform": platform.platform(), "packages": versions}
+    figures["when"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    out = ROOT / "logs" / "bench.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps(figures, indent=2) + "\n")
+    failed = 0
+    for key, value in figures.items():
+        if key in ("machine", "when"):
+            continue
+        target = TARGETS.get(key)
+        verdict = ""
+        if target is not None:
+            ok = value <= target[1]  # type: ignore[operator]
+            failed += not ok
+            verdict = f"  (target {target[0]} {target[1]}: {'ok' if ok else 'MISSED'})"
+        print(f"{key:32} {value}{verdict}")
+    print(f"written to {out}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,115 @@
+"""The command line, run as a real process: start-up weight, exit codes, JSON output, plugins."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+from conftest import ROOT, cli_env, run_cli
+
+RECIPE = """
+    name: cli demo
+    vars: {a: 2.0}
+    devices:
+      stage: {use: toy.stage}
+    steps:
+      - {id: s, use: toy.add, with: {a: "${vars.a}", b: 1}}
+      - {id: m, use: toy.move, with: {stage: stage, position_um: "${s.sum}"}}
+    outputs:
+      position_um: ${m.position_um}
+"""
+
+
+@pytest.fixture
+def recipe(tmp_path):
+    path = tmp_path / "r.yaml"
+    path.write_text(textwrap.dedent(RECIPE))
+    return path
+
+
+def modules_after(args: list[str]) -> set[str]:
+    code = (
+        "import sys, json\nfrom microalign.engine.cli import main\n"
+        f"try:\n    main({args!r})\nexcept SystemExit:\n    pass\n"
+        "print(json.dumps(sorted(sys.modules)), file=sys.stderr)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=cli_env(), cwd=ROOT)
+    return set(json.loads(proc.stderr.strip().splitlines()[-1]))
+
+
+def test_help_imports_nothing_heavy() -> None:
+    mods = modules_after(["--help"])
+    assert not {"numpy", "pydantic", "yaml", "cv2", "rerun"} & mods
+
+
+def test_validate_opens_no_device_and_imports_no_cv2_or_rerun(recipe) -> None:
+    mods = modules_after(["validate", str(recipe)])
+    assert not {"cv2", "rerun"} & mods
+    res = run_cli("validate", str(recipe))
+    assert (res.returncode, res.stdout.strip()) == (0, f"{recipe}: ok (2 steps, 1 devices)")
+
+
+def test_run_json_prints_exactly_one_object(recipe, tmp_path) -> None:
+    res = run_cli("run", str(recipe), "--dry-run", "--json", "--no-rrd", "--set", "vars.a=4", "--logs", str(tmp_path / "logs"))
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)  # the whole of stdout is one JSON object
+    assert set(out) == {"run_dir", "status", "outputs", "steps", "error"}
+    assert out["status"] == "succeeded" and out["outputs"] == {"position_um": 5.0}
+    assert out["steps"]["s"] == {"sum": 5.0, "count": 1}
+
+
+def test_run_human_output(recipe, tmp_path) -> None:
+    res = run_cli("run", str(recipe), "--dry-run", "--no-rrd", "--logs", str(tmp_path / "logs"))
+    assert res.returncode == 0
+    lines = res.stderr.splitlines()
+    assert lines[0].startswith("running cli demo (dry run): ")
+    assert [ln.split()[:2] for ln in lines[1:3]] == [["ok", "s"], ["ok", "m"]]
+    assert "position_um  3" in res.stdout and "succeeded" in res.stdout
+
+
+def test_set_errors_point_at_the_option(recipe) -> None:
+    res = run_cli("validate", str(recipe), "--set", "vars.a=[1", "--set", "steps.nope.with.a=1")
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == [
+        "--set vars.a=[1:1:8: invalid YAML: expected ',' or ']', but got '<stream end>' (while parsing a flow sequence)"
+    ]
+    res = run_cli("validate", str(recipe), "--set", "steps.m.with.position_um=far")
+    assert res.stderr.splitlines() == [
+        "--set steps.m.with.position_um=far:1:1: step 'm' (toy.move): position_um: input should be a valid number, "
+        "unable to parse string as a number (got 'far')"
+    ]
+
+
+def test_exit_codes_and_no_tracebacks(recipe, tmp_path) -> None:
+    missing = run_cli("run", str(tmp_path / "nope.yaml"))
+    assert (missing.returncode, missing.stderr.strip()) == (2, f"{tmp_path / 'nope.yaml'}:1:1: no such file")
+    bad_plugin = run_cli("-p", "misspelled_plugin", "validate", str(recipe))
+    assert bad_plugin.returncode == 1
+    assert bad_plugin.stderr.startswith("error: plugin 'misspelled_plugin': unknown hook 'microalign_register_step'")
+    not_there = run_cli("-p", "no_such_module", "plugins")
+    assert not_there.stderr.startswith("error: cannot import plugin module 'no_such_module'")
+    for res in (missing, bad_plugin, not_there):
+        assert "Traceback" not in res.stdout + res.stderr
+
+
+def test_plugins_lists_third_party_types() -> None:
+    res = run_cli("plugins", "--json")
+    info = json.loads(res.stdout)
+    steps = {s["name"]: s for s in info["steps"]}
+    assert {"message", "wait", "toy.add", "toy.move"} <= set(steps)
+    move = {p["name"]: p for p in steps["toy.move"]["params"]}
+    assert move["stage"]["device"] == "FocusStage" and move["position_um"]["required"]
+    assert steps["toy.move"]["plugin"] == "toy_plugin"
+    without = run_cli("plugins", "--json", MICROALIGN_PLUGINS="")
+    assert "toy.add" not in {s["name"] for s in json.loads(without.stdout)["steps"]}
+
+
+def test_schema_checks_each_step_type_params() -> None:
+    schema = json.loads(run_cli("schema").stdout)
+    rules = {r["if"]["properties"]["use"]["const"]: r["then"] for r in schema["$defs"]["Step"]["allOf"]}
+    assert "toy.move" in rules and "message" in rules
+    ref = rules["toy.move"]["properties"]["with"]["$ref"].rsplit("/", 1)[-1]
+    assert set(schema["$defs"][ref]["required"]) == {"stage", "position_um"}
