@@ -1,0 +1,61 @@
+"""Plugin loading: built-ins as ordinary plugins, entry points, autoload switch, bad plugins."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+from conftest import TESTS, run_cli
+
+from microalign.engine.errors import PluginError
+from microalign.engine.plugins import BUILTIN_PLUGINS, load_plugins
+from microalign.engine.registry import Registry
+
+
+@pytest.fixture
+def entry_point_dir(tmp_path):
+    """A real installed distribution (a .dist-info on the path) declaring the test plugin in the
+    'microalign' entry-point group, as `pip install` of a third-party package would."""
+    dist = tmp_path / "microalign_toy-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: microalign-toy\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[microalign]\ntoy = toy_plugin\n")
+    return tmp_path
+
+
+def step_names(res) -> set[str]:
+    return {s["name"] for s in json.loads(res.stdout)["steps"]}
+
+
+def test_entry_point_plugins_load_unless_autoload_is_off(entry_point_dir) -> None:
+    path = os.pathsep.join([str(entry_point_dir), str(TESTS / "plugins")])
+    on = run_cli("plugins", "--json", MICROALIGN_PLUGINS="", PYTHONPATH=path)
+    assert "toy.add" in step_names(on)
+    off = run_cli("plugins", "--json", MICROALIGN_PLUGINS="", PYTHONPATH=path, MICROALIGN_DISABLE_PLUGIN_AUTOLOAD="1")
+    assert "toy.add" not in step_names(off) and "message" in step_names(off)
+
+
+def test_builtins_are_ordinary_plugins() -> None:
+    plugins = load_plugins()
+    names = {plugins.pm.get_name(p) for p in plugins.pm.get_plugins()}
+    assert set(BUILTIN_PLUGINS) <= names
+    assert plugins.registry.steps["message"].plugin == "microalign.plugins.steps.core"
+
+
+def test_misspelled_hooks_are_refused() -> None:
+    with pytest.raises(PluginError, match=r"plugin 'misspelled_plugin': unknown hook 'microalign_register_step'"):
+        load_plugins(["misspelled_plugin"])
+
+
+def test_duplicate_and_malformed_registrations() -> None:
+    from toy_plugin import add
+
+    reg = Registry()
+    reg.register_step(add, "first")
+    with pytest.raises(PluginError, match=r"step type 'toy.add' is registered twice: by 'toy_plugin' and 'toy_plugin'"):
+        reg.register_step(add, "second")
+    with pytest.raises(PluginError, match=r"plugin 'bad' registered <function .*> as a step: expected a StepType"):
+        reg.register_step(lambda ctx, p: None, "bad")  # type: ignore[arg-type]
+    with pytest.raises(PluginError, match=r"plugin 'bad' registered <class 'int'> as a device"):
+        reg.register_device(int, "bad")
