@@ -9,6 +9,7 @@ the types fit) and conditions. The result, a :class:`Compiled` recipe, is what t
 from __future__ import annotations
 
 import difflib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -77,6 +78,11 @@ class Compiled:
 
 def _fields(model: type[BaseModel]) -> list[str]:
     return [info.alias or name for name, info in model.model_fields.items()]
+
+
+def _top_level_fields(model: type[BaseModel]) -> Callable[[Path_], list[str] | None]:
+    """The keys allowed at the top of a ``with:`` block (for "did you mean")."""
+    return lambda path: None if path else _fields(model)
 
 
 def _suggest(name: str, known: list[str]) -> str:
@@ -226,7 +232,7 @@ class _Checker:
             except ValidationError as exc:
                 report_validation(
                     exc, resolved, (*path, "with"), self.src, self.diag,
-                    fields_at=lambda p, m=kind.params: _fields(m) if not p else None,
+                    fields_at=_top_level_fields(kind.params),
                     what=f"device {name!r} ({use})",
                 )
                 continue
@@ -330,8 +336,8 @@ class _Checker:
         except ValidationError as exc:
             report_validation(
                 exc, item.with_, base, self.src, self.diag,
-                fields_at=lambda q: _fields(kind.params) if not q else None,
-                skip=lambda q: any(q[: len(r) - len(base)] == r[len(base):] for r in ref_paths),
+                fields_at=_top_level_fields(kind.params),
+                skip=lambda q: bool(q) and any(_overlap(q, r[len(base):]) for r in ref_paths),
                 what=f"step {item.id!r} ({item.use})",
             )
         for fname, ref in device_refs(kind.params):
@@ -362,6 +368,12 @@ class _Checker:
                 self.collect_ids(item.repeat.steps, (*p, "repeat", "steps"))
 
 
+def _overlap(a: Path_, b: Path_) -> bool:
+    """Whether one path lies inside the other (an error at a list holding a reference, say)."""
+    n = min(len(a), len(b))
+    return a[:n] == b[:n]
+
+
 def _model_at(data: Any, path: Path_) -> type[BaseModel] | None:
     """The recipe model that validates the mapping at ``path`` (for "did you mean" hints)."""
     model: type[BaseModel] | None = Recipe
@@ -369,20 +381,28 @@ def _model_at(data: Any, path: Path_) -> type[BaseModel] | None:
     parts = list(path)
     while parts and model is not None:
         part = parts.pop(0)
-        cur = cur[part] if isinstance(cur, (dict, list)) else None
+        cur = _child(cur, part)
         if model is Recipe and part == "devices" and parts:
-            cur = cur[parts.pop(0)] if isinstance(cur, dict) else None
+            cur = _child(cur, parts.pop(0))
             model = DeviceSpec
         elif model is DeviceSpec and part == "fake":
             model = DeviceFake
         elif model in (Recipe, Repeat) and part == "steps" and parts:
-            cur = cur[parts.pop(0)] if isinstance(cur, list) else None
+            cur = _child(cur, parts.pop(0))
             model = RepeatItem if isinstance(cur, dict) and "repeat" in cur else Step
         elif model is RepeatItem and part == "repeat":
             model = Repeat
         else:
             model = None
     return model
+
+
+def _child(value: Any, key: str | int) -> Any:
+    if isinstance(value, dict):
+        return value.get(key)
+    if isinstance(value, list) and isinstance(key, int) and -len(value) <= key < len(value):
+        return value[key]
+    return None
 
 
 def _fields_of(model: type[BaseModel] | None) -> list[str] | None:

@@ -153,7 +153,7 @@ COMMANDS = {"run": cmd_run, "validate": cmd_validate, "plugins": cmd_plugins,
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        return int(COMMANDS[args.command](args))
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_ABORTED

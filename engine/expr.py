@@ -410,9 +410,15 @@ def evaluate(node: Node, lookup: Callable[[Ref], Any]) -> Any:
         raise ExprError(f"cannot compute {_kind(a)} {a!r} {op} {_kind(b)} {b!r}", node.offset)
     if op in ("/", "%") and b == 0:
         raise ExprError(f"division by zero ({a!r} {op} 0)", node.offset)
-    result = {"+": lambda: a + b, "-": lambda: a - b, "*": lambda: a * b,
-              "/": lambda: a / b, "%": lambda: math.fmod(a, b)}[op]()
-    return result
+    if op == "+":
+        return a + b
+    if op == "-":
+        return a - b
+    if op == "*":
+        return a * b
+    if op == "/":
+        return a / b
+    return math.fmod(a, b)
 
 
 def infer(node: Node, ref_type: Callable[[Ref], Type]) -> Type:

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel
 from pydantic.json_schema import models_json_schema
@@ -39,7 +39,7 @@ def _fields(model: type[BaseModel]) -> list[dict[str, Any]]:
 
 def _type_text(prop: dict[str, Any], defs: dict[str, Any]) -> str:
     if "$ref" in prop:
-        return prop["$ref"].rsplit("/", 1)[-1]
+        return str(prop["$ref"]).rsplit("/", 1)[-1]
     if "anyOf" in prop:
         return " | ".join(_type_text(p, defs) for p in prop["anyOf"])
     if "enum" in prop:
@@ -97,7 +97,7 @@ def recipe_schema(registry: Registry) -> dict[str, Any]:
     type's Params by ``if use == T then with: Params(T)``."""
     steps = sorted(registry.steps.values(), key=lambda s: s.name)
     devices = sorted(registry.devices.values(), key=lambda d: d.name)
-    models: list[tuple[type[BaseModel], str]] = [(Recipe, "validation")]
+    models: list[tuple[type[BaseModel], Literal["validation"]]] = [(Recipe, "validation")]
     models += [(s.params, "validation") for s in steps] + [(d.params, "validation") for d in devices]
     refs, schema = models_json_schema(models, title="microalign recipe")
     defs = schema["$defs"]

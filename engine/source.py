@@ -98,13 +98,13 @@ class _Loader(yaml.SafeLoader):
 
     yaml_implicit_resolvers: dict[str, Any] = {}  # noqa: RUF012 - PyYAML's class-level table
 
-    def compose_scalar_node(self, anchor: str | None) -> ScalarNode:
-        event = self.get_event()
+    def compose_scalar_node(self, anchor: Any) -> ScalarNode:
+        event = self.get_event()  # type: ignore[no-untyped-call]
         if not isinstance(event, ScalarEvent):  # PyYAML only calls this on a scalar event
             raise yaml.composer.ComposerError(None, None, "expected a scalar", event.start_mark)
         explicit = event.tag not in (None, "!")
-        tag = event.tag if explicit else self.resolve(ScalarNode, event.value, event.implicit)
-        node = ScalarNode(tag, event.value, event.start_mark, event.end_mark, style=event.style)
+        tag = event.tag if explicit else self.resolve(ScalarNode, event.value, event.implicit)  # type: ignore[no-untyped-call]
+        node = ScalarNode(tag, event.value, event.start_mark, event.end_mark, style=event.style)  # type: ignore[arg-type]
         node.explicit_tag = explicit  # type: ignore[attr-defined]
         if anchor is not None:
             self.anchors[anchor] = node

@@ -1,10 +1,13 @@
-"""General-purpose steps every recipe can use: ``message`` and ``wait``."""
+"""General-purpose steps every recipe can use: ``message``, ``wait`` and ``grab``."""
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from pydantic import BaseModel, ConfigDict, Field
 
-from microalign.engine import StepContext, hookimpl, step
+from microalign.engine import DeviceRef, StepContext, hookimpl, step
+from microalign.engine.protocols import Camera
 
 
 class _Model(BaseModel):
@@ -47,7 +50,27 @@ def wait(ctx: StepContext, params: WaitParams) -> WaitOutputs:
     return WaitOutputs(waited_s=ctx.clock.monotonic() - start)
 
 
+class GrabParams(_Model):
+    camera: Annotated[str, DeviceRef(Camera)] = Field(description="The camera to grab from.")
+
+
+class GrabOutputs(_Model):
+    width_px: int = Field(description="Frame width.")
+    height_px: int = Field(description="Frame height.")
+    mean: float = Field(description="Mean grey level of the frame.")
+
+
+@step("grab", params=GrabParams, outputs=GrabOutputs)
+def grab(ctx: StepContext, params: GrabParams) -> GrabOutputs:
+    """Grab one frame from a camera and log it (a snapshot for the record)."""
+    frame = ctx.device(params.camera, Camera).grab()
+    ctx.log.image(params.camera, frame.image, frame.meta)
+    height, width = frame.image.shape[:2]
+    return GrabOutputs(width_px=int(width), height_px=int(height), mean=float(frame.image.mean()))
+
+
 @hookimpl
 def microalign_register_steps(register) -> None:  # type: ignore[no-untyped-def]
     register(message)
     register(wait)
+    register(grab)
