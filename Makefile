@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test bench lint typecheck clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,13 +15,21 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/microalign run recipes/demo.yaml --dry-run
 
-test: $(STAMP)
+test: $(STAMP) typecheck
 	$(BIN)/lint-imports
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
+
+# mypy does not understand setuptools' package-dir mapping: give it a tree shaped like the
+# installed namespace package, made of symlinks.
+typecheck: $(STAMP)
+	mkdir -p .typecheck/microalign
+	for d in engine plugins devices; do ln -sfn ../../$$d .typecheck/microalign/$$d; done
+	MYPYPATH=.typecheck $(BIN)/mypy --strict --namespace-packages --explicit-package-bases \
+		-p microalign.engine
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

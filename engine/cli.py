@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -140,7 +141,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(server.url, flush=True)
         print("serving; press Ctrl-C to stop", file=sys.stderr, flush=True)
         try:
-            server.wait()
+            while True:
+                time.sleep(3600)
         except KeyboardInterrupt:
             pass
     return EXIT_OK
