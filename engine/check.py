@@ -3,7 +3,9 @@
 Everything that can be known before a device opens is checked here, and every problem is
 collected with its location: the recipe's shape, device and step types, their parameters,
 device capabilities, the ``${...}`` references (the step exists earlier, declares the output,
-the types fit) and conditions. The result, a :class:`Compiled` recipe, is what the runner runs.
+the types fit) and conditions. A part whose shape is wrong is reported once and then treated
+as unknown, so that the rest of the recipe is still checked without a cascade of follow-on
+errors. The result, a :class:`Compiled` recipe, is what the runner runs.
 """
 
 from __future__ import annotations
@@ -12,14 +14,14 @@ import difflib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from microalign.engine import expr
 from microalign.engine.diagnostics import Diagnostics
-from microalign.engine.located_errors import report_validation
-from microalign.engine.recipe import DeviceFake, DeviceSpec, Recipe, Repeat, RepeatItem, Step
+from microalign.engine.located_errors import report_validation, validate_strict
+from microalign.engine.recipe import DeviceFake, DeviceSpec, Recipe, Repeat, RepeatItem, Step, StepItem
 from microalign.engine.registry import DeviceType, Registry, StepType, device_refs
 from microalign.engine.schema_types import SchemaNode, fits, type_of_value
 from microalign.engine.source import Located, Path_
@@ -27,9 +29,12 @@ from microalign.engine.source import Located, Path_
 __all__ = ["Compiled", "CompiledDevice", "CompiledRepeat", "CompiledStep", "check"]
 
 Mode = str  # "real" or "fake"
+M = TypeVar("M", bound=BaseModel)
 REPEAT_OUTPUTS = SchemaNode(
     {"type": "object", "properties": {"iterations": {"type": "integer"}, "converged": {"type": "boolean"}}}
 )
+UNKNOWN = SchemaNode({})
+_ITEM = TypeAdapter(StepItem)
 
 
 @dataclass(frozen=True)
@@ -76,6 +81,17 @@ class Compiled:
     """Step id -> step type (``"repeat"`` for loops)."""
 
 
+@dataclass(frozen=True)
+class _Broken:
+    """A step-list item whose shape is wrong (already reported): its id, if any, is known to
+    exist, so references to it do not pile up more errors."""
+
+    id: str | None
+
+
+Item = Step | RepeatItem | _Broken
+
+
 def _fields(model: type[BaseModel]) -> list[str]:
     return [info.alias or name for name, info in model.model_fields.items()]
 
@@ -90,6 +106,11 @@ def _suggest(name: str, known: list[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
+def _kind_name(kind: type) -> str:
+    dtype = getattr(kind, "device_type", None)
+    return dtype.name if isinstance(dtype, DeviceType) else kind.__name__
+
+
 class _Checker:
     def __init__(self, src: Located, registry: Registry, recipe_dir: Path) -> None:
         self.src = src
@@ -99,10 +120,27 @@ class _Checker:
         self.vars: dict[str, Any] = {}
         self.all_ids: dict[str, Path_] = {}
         self.ids: dict[str, str] = {}
+        self.broken: set[Path_] = set()
+        """Paths of strings whose ``${...}`` did not parse (reported once, then left alone)."""
+        self.loops: list[str] = []
+        """Ids of the repeat blocks enclosing the step being checked."""
+        self.broken_devices: set[str] = set()
 
-    # -- helpers
+    # ---------------------------------------------------------------- helpers
     def err(self, path: Path_, message: str, *, key: bool = False, offset: int = 0) -> None:
         self.diag.extend(self.src.error(path, message, key=key, offset=offset))
+
+    def validate(
+        self, model: type[M], data: Any, base: Path_, *, what: str = "",
+        fields_at: Callable[[Path_], list[str] | None] | None = None,
+        skip: Callable[[Path_], bool] = lambda _p: False,
+    ) -> M | None:
+        try:
+            return validate_strict(model, data)
+        except ValidationError as exc:
+            report_validation(exc, data, base, self.src, self.diag, what=what, skip=skip,
+                              fields_at=fields_at or _top_level_fields(model))
+            return None
 
     def compile_tree(self, value: Any, path: Path_, templates: list[tuple[Path_, expr.Template]]) -> Any:
         if isinstance(value, str):
@@ -110,6 +148,7 @@ class _Checker:
                 t = expr.parse_template(value)
             except expr.ExprError as exc:
                 self.err(path, f"in {value!r}: {exc.message}", offset=exc.offset)
+                self.broken.add(path)
                 return value
             if t is None:
                 return value.replace("$${", "${")
@@ -121,9 +160,10 @@ class _Checker:
             return [self.compile_tree(v, (*path, i), templates) for i, v in enumerate(value)]
         return value
 
-    def ref_type(self, ref: expr.Ref, scope: dict[str, SchemaNode], here: str | None) -> expr.Type:
+    # ---------------------------------------------------------------- references
+    def ref_type(self, ref: expr.Ref, scope: dict[str, SchemaNode] | None, here: str | None) -> expr.Type:
+        """The type ``ref`` gives; ``scope`` None means device parameters (vars only)."""
         head, name = ref.path[0], ref.path[1]
-        rest = ref.path[2:]
         if head == "vars":
             if name not in self.vars:
                 known = sorted(self.vars)
@@ -133,22 +173,28 @@ class _Checker:
                     ref.offset,
                 )
             value = self.vars[name]
-            for part in rest:
+            for part in ref.path[2:]:
                 try:
                     value = value[part]
                 except (KeyError, IndexError, TypeError):
                     raise expr.ExprError(f"${{{ref.text}}}: vars.{name} has no element {part!r}", ref.offset) from None
             return type_of_value(value)
+        if scope is None:
+            raise expr.ExprError(
+                "device parameters can use ${vars.*} only, not step outputs (devices open before any step runs)",
+                ref.offset,
+            )
         if not isinstance(head, str) or head not in scope:
             if head == here:
                 msg = f"step {head!r} cannot use its own outputs"
+            elif head in self.loops:
+                msg = f"repeat {head!r} cannot use its own outputs inside its body: they exist after the loop"
             elif head in self.all_ids:
                 msg = f"step {head!r} runs later: a step can only use outputs of steps before it"
             else:
-                known = sorted(self.all_ids)
-                msg = f"no step {head!r}{_suggest(str(head), known)}"
+                msg = f"no step {head!r}{_suggest(str(head), sorted(self.all_ids))}"
             raise expr.ExprError(msg, ref.offset)
-        node: SchemaNode = scope[head]
+        node = scope[head]
         walked = str(head)
         for part in ref.path[1:]:
             nxt = node.child(part)
@@ -156,7 +202,7 @@ class _Checker:
                 if walked == head:
                     props = sorted(node.schema.get("properties", {}))
                     raise expr.ExprError(
-                        f"step {head!r} ({self.ids.get(str(head))}) has no output {part!r}"
+                        f"step {head!r} ({self.ids.get(head)}) has no output {part!r}"
                         f"{_suggest(str(part), props)}; its outputs: {', '.join(props) or 'none'}",
                         ref.offset,
                     )
@@ -169,46 +215,72 @@ class _Checker:
     def check_templates(
         self,
         templates: list[tuple[Path_, expr.Template]],
-        scope: dict[str, SchemaNode],
+        scope: dict[str, SchemaNode] | None,
         here: str | None,
-        expected_at: Any = None,
+        expected_at: Callable[[Path_], SchemaNode | None] | None = None,
     ) -> None:
         for path, t in templates:
+            offset = 0
             try:
-                for node, _ in t.nodes():
+                for node, offset in t.nodes():
                     kind = expr.infer(node, lambda r: self.ref_type(r, scope, here))
-                    if t.whole is not None and expected_at is not None:
-                        expected = expected_at(path)
-                        if expected is not None and not fits(kind, expected.kinds()):
-                            raise expr.ExprError(
-                                f"gives {kind}, but {path[-1]!r} expects {expected.describe()}", 0
-                            )
+                    expected = expected_at(path) if expected_at is not None else None
+                    if expected is None:
+                        continue
+                    if t.whole is not None and not fits(kind, expected.kinds()):
+                        raise expr.ExprError(f"gives {kind}, but {path[-1]!r} expects {expected.describe()}", 0)
+                    if t.whole is None and not fits("string", expected.kinds()):
+                        offset = 0
+                        raise expr.ExprError(
+                            f"text around ${{...}} gives a string, but {path[-1]!r} expects "
+                            f"{expected.describe()}; write the value as one ${{...}}", 0
+                        )
             except expr.ExprError as exc:
-                offset = dict((id(n), o) for n, o in t.nodes()).get(id(node), 0) + exc.offset
-                self.err(path, exc.message, offset=offset)
+                self.err(path, exc.message, offset=offset + exc.offset)
 
     def condition(
         self, value: Any, path: Path_, scope: dict[str, SchemaNode], here: str | None
     ) -> expr.Template | bool | None:
         if value is None or isinstance(value, bool):
             return value
+        name = path[-1]
+        example = "such as ${verify.within_tolerance}"
+        if not isinstance(value, str):
+            self.err(path, f"{name!r} must be a ${{...}} condition {example}, or true/false; not {value!r}")
+            return None
         templates: list[tuple[Path_, expr.Template]] = []
         compiled = self.compile_tree(value, path, templates)
-        if not isinstance(compiled, expr.Template) or compiled.whole is None:
-            if isinstance(compiled, str):
-                self.err(path, f"{path[-1]!r} must be a condition such as ${{verify.within_tolerance}}, not {value!r}")
-            elif isinstance(compiled, expr.Template):
-                self.err(path, f"{path[-1]!r} must be one ${{...}} condition, not text around it")
+        if path in self.broken:
+            return None
+        if not isinstance(compiled, expr.Template):
+            self.err(path, f"{name!r} must be a ${{...}} condition {example}, not {value!r}")
+            return None
+        if compiled.whole is None:
+            self.err(path, f"{name!r} must be one ${{...}} condition, not text around it")
             return None
         try:
             kind = expr.infer(compiled.whole, lambda r: self.ref_type(r, scope, here))
             if kind not in ("boolean", "any"):
-                self.err(path, f"{path[-1]!r} must give a boolean, but {value!r} gives {kind}", offset=2)
+                self.err(path, f"{name!r} must give true or false, but {value!r} gives {kind}", offset=2)
         except expr.ExprError as exc:
             self.err(path, exc.message, offset=2 + exc.offset)
         return compiled
 
-    # -- devices
+    # ---------------------------------------------------------------- vars and devices
+    def check_vars(self, raw: Any) -> None:
+        def walk(v: Any, p: Path_) -> None:
+            if isinstance(v, str) and "${" in v.replace("$${", ""):
+                name = "vars" + "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in p[1:])
+                self.err(p, f"{name}: a variable is a plain value and cannot hold ${{...}} (write $${{ for a literal '${{')")
+            elif isinstance(v, dict):
+                for k, x in v.items():
+                    walk(x, (*p, k))
+            elif isinstance(v, list):
+                for i, x in enumerate(v):
+                    walk(x, (*p, i))
+
+        walk(raw, ("vars",))
+
     def device(self, name: str, spec: DeviceSpec, specs: dict[str, DeviceSpec]) -> dict[Mode, CompiledDevice]:
         out: dict[Mode, CompiledDevice] = {}
         base: Path_ = ("devices", name)
@@ -226,75 +298,90 @@ class _Checker:
                 known = sorted(self.reg.devices)
                 self.err((*path, "use"), f"unknown device type {use!r}{_suggest(use, known)}; known: {', '.join(known)}")
                 continue
-            resolved = self.resolve_vars(params, (*path, "with"))
-            try:
-                model = kind.params.model_validate(resolved)
-            except ValidationError as exc:
-                report_validation(
-                    exc, resolved, (*path, "with"), self.src, self.diag,
-                    fields_at=_top_level_fields(kind.params),
-                    what=f"device {name!r} ({use})",
-                )
-                continue
+            wpath = (*path, "with")
+            resolved, bad = self.resolve_vars(params, wpath)
             for fname, ref in device_refs(kind.params):
-                target = getattr(model, fname)
-                self.check_device_ref(target, ref.kind, (*path, "with", fname), specs, mode, f"device {name!r}")
+                target = resolved.get(fname, kind.params.model_fields[fname].default)
+                if isinstance(target, str) and (*wpath, fname) not in bad:
+                    self.check_device_ref(target, ref.kind, (*wpath, fname), specs, mode, f"device {name!r}")
+            model = self.validate(
+                kind.params, resolved, wpath, what=f"device {name!r} ({use})",
+                skip=_skip_within(wpath, bad),
+            )
+            if model is None:
+                continue
             compiled = CompiledDevice(name, kind, model)
             out[mode] = compiled
             if mode == "real" and kind.simulated and spec.fake is None:
                 out["fake"] = compiled
         return out
 
-    def resolve_vars(self, value: Any, path: Path_) -> Any:
+    def resolve_vars(self, value: Any, path: Path_) -> tuple[Any, set[Path_]]:
+        """Device params with their ``${vars.*}`` filled in, and the paths that could not be."""
         templates: list[tuple[Path_, expr.Template]] = []
         tree = self.compile_tree(value, path, templates)
-        self.check_templates(templates, {}, None)
-        if self.diag:
-            return value
+        before = len(self.diag.problems)
+        bad = {p for p in self.broken if p[: len(path)] == path}
+        for tp, t in templates:
+            self.check_templates([(tp, t)], None, None)
+            if len(self.diag.problems) > before:
+                bad.add(tp)
+                before = len(self.diag.problems)
 
         def subst(v: Any, p: Path_) -> Any:
-            if isinstance(v, expr.Template):
+            if isinstance(v, expr.Template) and p not in bad:
                 try:
-                    return _render(v, lambda r: _walk(self.vars[r.path[1]], r.path[2:]))
+                    return _render(v, lambda r: _walk(self.vars[str(r.path[1])], r.path[2:]))
                 except (expr.ExprError, KeyError, IndexError, TypeError) as exc:
-                    self.err(p, f"cannot evaluate {v!r}: {exc}")
+                    self.err(p, f"cannot evaluate this: {getattr(exc, 'message', exc)}")
+                    bad.add(p)
                     return None
+            if isinstance(v, expr.Template):
+                return None
             if isinstance(v, dict):
                 return {k: subst(x, (*p, k)) for k, x in v.items()}
             if isinstance(v, list):
                 return [subst(x, (*p, i)) for i, x in enumerate(v)]
             return v
 
-        return subst(tree, path)
+        resolved = subst(tree, path)
+        return (resolved if isinstance(resolved, dict) else {}), bad
 
     def check_device_ref(
         self, target: str, kind: type, path: Path_, specs: dict[str, DeviceSpec], mode: Mode, who: str
     ) -> None:
+        if target in self.broken_devices:
+            return
         spec = specs.get(target)
         if spec is None:
             self.err(path, f"{who}: no device named {target!r}{_suggest(target, sorted(specs))}")
             return
-        use = spec.use if mode == "real" else (spec.fake.use if spec.fake else spec.use)
         if mode == "real" and spec.use is None:
             self.err(path, f"{who}: device {target!r} exists only in dry runs (it has no 'use')")
             return
+        use = spec.use if mode == "real" or spec.fake is None else spec.fake.use
         dtype = self.reg.devices.get(use or "")
         if dtype is not None and not dtype.provides(kind):
-            self.err(path, f"{who}: device {target!r} ({use}) is not a {kind.__name__}")
+            self.err(path, f"{who}: device {target!r} ({use}) is not a {_kind_name(kind)}")
 
-    # -- steps
+    # ---------------------------------------------------------------- steps
     def steps(
-        self, items: list[Step | RepeatItem], path: Path_, scope: dict[str, SchemaNode],
-        specs: dict[str, DeviceSpec],
+        self, items: list[Item], path: Path_, scope: dict[str, SchemaNode], specs: dict[str, DeviceSpec],
     ) -> tuple[CompiledStep | CompiledRepeat, ...]:
         out: list[CompiledStep | CompiledRepeat] = []
         for i, item in enumerate(items):
             p = (*path, i)
+            if isinstance(item, _Broken):
+                if item.id is not None:
+                    scope[item.id] = UNKNOWN
+                continue
             if isinstance(item, RepeatItem):
-                when = self.condition(item.when, (*p, "when"), scope, item.id)
+                when = self.condition(item.when, (*p, "when"), scope, None)
                 inner = dict(scope)
-                body = self.steps(item.repeat.steps, (*p, "repeat", "steps"), inner, specs)
-                until = self.condition(item.repeat.until, (*p, "repeat", "until"), inner, item.id)
+                self.loops.append(item.id or "")
+                body = self.steps(list(item.repeat.steps), (*p, "repeat", "steps"), inner, specs)
+                until = self.condition(item.repeat.until, (*p, "repeat", "until"), inner, None)
+                self.loops.pop()
                 scope.update(inner)
                 if item.id is not None:
                     scope[item.id] = REPEAT_OUTPUTS
@@ -305,7 +392,7 @@ class _Checker:
             if compiled is not None:
                 out.append(compiled)
             kind = self.reg.steps.get(item.use)
-            scope[item.id] = SchemaNode(kind.outputs.model_json_schema(mode="serialization")) if kind else SchemaNode({})
+            scope[item.id] = SchemaNode(kind.outputs.model_json_schema(mode="serialization")) if kind else UNKNOWN
         return tuple(out)
 
     def step(self, item: Step, p: Path_, scope: dict[str, SchemaNode], specs: dict[str, DeviceSpec]) -> CompiledStep | None:
@@ -328,21 +415,14 @@ class _Checker:
             return node
 
         self.check_templates(templates, scope, item.id, expected_at)
-        ref_paths = {tp for tp, _ in templates}
-        static: BaseModel | None = None
-        try:
-            model = kind.params.model_validate(item.with_)
-            static = None if ref_paths else model
-        except ValidationError as exc:
-            report_validation(
-                exc, item.with_, base, self.src, self.diag,
-                fields_at=_top_level_fields(kind.params),
-                skip=lambda q: bool(q) and any(_overlap(q, r[len(base):]) for r in ref_paths),
-                what=f"step {item.id!r} ({item.use})",
-            )
+        dynamic = {tp for tp, _ in templates} | {b for b in self.broken if b[: len(base)] == base}
+        model = self.validate(
+            kind.params, item.with_, base, what=f"step {item.id!r} ({item.use})",
+            skip=_skip_within(base, dynamic),
+        )
         for fname, ref in device_refs(kind.params):
             target = item.with_.get(fname, kind.params.model_fields[fname].default)
-            if not isinstance(target, str) or (*base, fname) in ref_paths:
+            if not isinstance(target, str) or (*base, fname) in dynamic:
                 continue
             spec = specs.get(target)
             modes = ["real"] if spec is not None and spec.use is not None else []
@@ -350,9 +430,10 @@ class _Checker:
                 modes.append("fake")
             for mode in modes or ["real"]:
                 self.check_device_ref(target, ref.kind, (*base, fname), specs, mode, f"step {item.id!r}")
+        static = model if model is not None and not dynamic else None
         return CompiledStep(item.id, kind, tree, static, when, item.timeout_s, p)
 
-    def collect_ids(self, items: list[Step | RepeatItem], path: Path_) -> None:
+    def collect_ids(self, items: list[Item], path: Path_) -> None:
         for i, item in enumerate(items):
             p = (*path, i)
             ident = item.id
@@ -363,15 +444,83 @@ class _Checker:
                     self.err((*p, "id"), f"step id {ident!r} {why}")
                 else:
                     self.all_ids[ident] = p
-                    self.ids[ident] = "repeat" if isinstance(item, RepeatItem) else item.use
+                    self.ids[ident] = (
+                        "repeat" if isinstance(item, RepeatItem) else item.use if isinstance(item, Step) else "?"
+                    )
             if isinstance(item, RepeatItem):
-                self.collect_ids(item.repeat.steps, (*p, "repeat", "steps"))
+                self.collect_ids(list(item.repeat.steps), (*p, "repeat", "steps"))
+
+    # ---------------------------------------------------------------- salvage
+    def salvage(self, data: dict[str, Any]) -> Recipe:
+        """The parts of a recipe whose shape is right (the rest was reported): enough to go on
+        checking references, types and devices."""
+        raw_vars = data.get("vars")
+        raw_devices = data.get("devices")
+        devices: dict[str, DeviceSpec] = {}
+        for name, raw in (raw_devices.items() if isinstance(raw_devices, dict) else []):
+            try:
+                devices[name] = validate_strict(DeviceSpec, raw)
+            except ValidationError:
+                self.broken_devices.add(name)
+        raw_outputs = data.get("outputs")
+        calibration = data.get("calibration")
+        return Recipe.model_construct(
+            name=str(data.get("name") or "?"),
+            description="",
+            vars=raw_vars if isinstance(raw_vars, dict) else {},
+            devices=devices,
+            calibration=calibration if isinstance(calibration, str) else None,
+            steps=self.salvage_items(data.get("steps")),
+            outputs=raw_outputs if isinstance(raw_outputs, dict) else {},
+        )
+
+    def salvage_items(self, raw: Any) -> list[Item]:
+        items: list[Item] = []
+        for entry in raw if isinstance(raw, list) else []:
+            try:
+                items.append(_ITEM.validate_json(_dumps(entry), strict=True))
+                continue
+            except ValidationError:
+                pass
+            ident = entry.get("id") if isinstance(entry, dict) else None
+            ident = ident if isinstance(ident, str) else None
+            loop = entry.get("repeat") if isinstance(entry, dict) else None
+            if isinstance(loop, dict) and isinstance(loop.get("steps"), list):
+                body = Repeat.model_construct(
+                    max=loop["max"] if isinstance(loop.get("max"), int) and loop["max"] >= 1 else 1,
+                    until=loop.get("until", True), steps=self.salvage_items(loop["steps"]),
+                    fail_if_not_converged=False,
+                )
+                items.append(RepeatItem.model_construct(id=ident, repeat=body, when=entry.get("when"), description=""))
+            else:
+                items.append(_Broken(ident))
+        return items
+
+
+def _skip_within(base: Path_, dynamic: set[Path_]) -> Callable[[Path_], bool]:
+    """Skip validation errors at (or around) values that are references or broken ones: their
+    problems are reported by the reference checks, once."""
+    return lambda q: bool(q) and any(_overlap((*base, *q), d) for d in dynamic)
+
+
+def _dumps(value: Any) -> str:
+    import json
+
+    return json.dumps(value, allow_nan=True)
 
 
 def _overlap(a: Path_, b: Path_) -> bool:
     """Whether one path lies inside the other (an error at a list holding a reference, say)."""
     n = min(len(a), len(b))
     return a[:n] == b[:n]
+
+
+def _child(value: Any, key: str | int) -> Any:
+    if isinstance(value, dict):
+        return value.get(key)
+    if isinstance(value, list) and isinstance(key, int) and -len(value) <= key < len(value):
+        return value[key]
+    return None
 
 
 def _model_at(data: Any, path: Path_) -> type[BaseModel] | None:
@@ -397,25 +546,13 @@ def _model_at(data: Any, path: Path_) -> type[BaseModel] | None:
     return model
 
 
-def _child(value: Any, key: str | int) -> Any:
-    if isinstance(value, dict):
-        return value.get(key)
-    if isinstance(value, list) and isinstance(key, int) and -len(value) <= key < len(value):
-        return value[key]
-    return None
-
-
-def _fields_of(model: type[BaseModel] | None) -> list[str] | None:
-    return _fields(model) if model is not None else None
-
-
 def _walk(value: Any, rest: tuple[str | int, ...]) -> Any:
     for part in rest:
         value = value[part]
     return value
 
 
-def _render(t: expr.Template, lookup: Any) -> Any:
+def _render(t: expr.Template, lookup: Callable[[expr.Ref], Any]) -> Any:
     if t.whole is not None:
         return expr.evaluate(t.whole, lookup)
     return "".join(p if isinstance(p, str) else _fmt(expr.evaluate(p[0], lookup)) for p in t.parts)
@@ -425,31 +562,34 @@ def _fmt(value: Any) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
+_TYPE_WORDS = {str: "string", int: "number", float: "number", bool: "boolean", list: "list"}
+
+
 def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
     """Check a loaded recipe; raise :class:`RecipeError` listing every problem found."""
     c = _Checker(src, registry, recipe_dir)
+    c.diag.problems.extend(src.problems)
     data = src.data
     if data is None:
         c.err((), "the recipe is empty: it needs at least 'name' and 'steps'")
         c.diag.raise_if_any()
     if not isinstance(data, dict):
-        c.err((), f"a recipe is a mapping of keys (name, steps, ...), not a {type(data).__name__}")
+        word = _TYPE_WORDS.get(type(data), type(data).__name__)
+        c.err((), f"a recipe is a mapping of keys (name, steps, ...), not a {word}")
         c.diag.raise_if_any()
-    try:
-        recipe = Recipe.model_validate(data)
-    except ValidationError as exc:
-        fields_at = lambda p: _fields_of(_model_at(data, p))  # noqa: E731
-        report_validation(exc, data, (), src, c.diag, fields_at=fields_at)
-        c.diag.raise_if_any()
-        raise  # unreachable: a validation error always has problems
+    recipe = c.validate(Recipe, data, (), fields_at=lambda p: _fields_of(_model_at(data, p)))
+    if recipe is None:
+        recipe = c.salvage(data)
     c.vars = dict(recipe.vars)
-    c.collect_ids(recipe.steps, ("steps",))
+    c.check_vars(data.get("vars"))
+    items: list[Item] = list(recipe.steps)
+    c.collect_ids(items, ("steps",))
     devices: dict[Mode, dict[str, CompiledDevice]] = {"real": {}, "fake": {}}
     for name, spec in recipe.devices.items():
         for mode, compiled in c.device(name, spec, recipe.devices).items():
             devices[mode][name] = compiled
     scope: dict[str, SchemaNode] = {}
-    steps = c.steps(recipe.steps, ("steps",), scope, recipe.devices)
+    steps = c.steps(items, ("steps",), scope, recipe.devices)
     out_templates: list[tuple[Path_, expr.Template]] = []
     outputs = {k: c.compile_tree(v, ("outputs", k), out_templates) for k, v in recipe.outputs.items()}
     c.check_templates(out_templates, scope, None)
@@ -460,3 +600,7 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
             c.err(("calibration",), f"calibration file {recipe.calibration!r} not found (looked at {calibration})")
     c.diag.raise_if_any()
     return Compiled(recipe, src, steps, devices, outputs, calibration, c.ids)
+
+
+def _fields_of(model: type[BaseModel] | None) -> list[str] | None:
+    return _fields(model) if model is not None else None

@@ -17,7 +17,7 @@ __all__ = ["apply_override", "load_recipe"]
 def load_recipe(path: str | Path, registry: Registry, sets: Iterable[str] = ()) -> Compiled:
     """Load, override, check and compile a recipe; raise :class:`RecipeError` listing every
     problem found."""
-    src = load_file(path)
+    src = load_file(path, lenient=True)
     for text in sets:
         apply_override(src, text)
     return check(src, registry, Path(path).resolve().parent)

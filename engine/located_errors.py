@@ -1,17 +1,30 @@
-"""Turning pydantic validation errors into located problems with readable messages."""
+"""Validating user data strictly, and turning pydantic's errors into located, readable problems."""
 
 from __future__ import annotations
 
 import difflib
+import json
+import re
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from microalign.engine.diagnostics import Diagnostics
+from microalign.engine.recipe import IDENTIFIER
 from microalign.engine.source import Located, Path_
 
-__all__ = ["data_path", "report_validation"]
+__all__ = ["data_path", "path_name", "report_validation", "validate_strict"]
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def validate_strict(model: type[M], data: Any) -> M:
+    """Validate YAML-shaped data without coercion: ``true`` is not 1, ``"5"`` is not a number.
+
+    Pydantic's strict JSON mode is exactly that (lists still fill tuples, integers fill floats),
+    so the data goes through JSON; what the recipe loader produces always can."""
+    return model.model_validate_json(json.dumps(data, allow_nan=True), strict=True)
 
 
 def data_path(data: Any, loc: tuple[Any, ...]) -> tuple[Path_, list[Any]]:
@@ -34,9 +47,40 @@ def data_path(data: Any, loc: tuple[Any, ...]) -> tuple[Path_, list[Any]]:
     return tuple(path), rest
 
 
+def path_name(path: Path_) -> str:
+    """``limits_um[1]`` for ``(..., "limits_um", 1)``: the last key and the indexes after it."""
+    if not path:
+        return "value"
+    i = len(path)
+    while i > 0 and isinstance(path[i - 1], int):
+        i -= 1
+    head = str(path[i - 1]) if i > 0 else ""
+    return head + "".join(f"[{p}]" for p in path[i:])
+
+
 def _short(value: Any) -> str:
-    text = repr(value)
+    text = json.dumps(value) if isinstance(value, (bool, type(None))) else repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+_WORDS = (
+    (re.compile(r" or instance of \w+"), ""),  # pydantic names our model classes: users never see them
+    (re.compile(r"a valid (dictionary|object)|an object"), "a mapping"),
+    (re.compile(r"a valid (list|array)"), "a list"),
+)
+
+
+def _is_name_error(err: Any) -> bool:
+    return bool(err["type"] == "string_pattern_mismatch" and err.get("ctx", {}).get("pattern") == IDENTIFIER)
+
+
+def _message(err: Any) -> str:
+    if _is_name_error(err):
+        return f"{err.get('input')!r} is not a valid name: use letters, digits and _, not starting with a digit"
+    msg = str(err["msg"])
+    for pattern, repl in _WORDS:
+        msg = pattern.sub(repl, msg)
+    return msg[0].lower() + msg[1:]
 
 
 def report_validation(
@@ -51,14 +95,20 @@ def report_validation(
     what: str = "",
 ) -> None:
     """Add one located problem per pydantic error. ``base`` is where ``data`` sits in the file;
-    ``skip`` drops errors at paths holding ``${...}`` (their types are checked statically);
-    ``fields_at`` lists the keys allowed at a path (for "did you mean")."""
+    ``skip`` drops errors at paths already reported otherwise (a broken ``${...}``, a value the
+    loader refused); ``fields_at`` lists the keys allowed at a path (for "did you mean")."""
     prefix = f"{what}: " if what else ""
+    errors = []
     for err in exc.errors(include_url=False):
         path, rest = data_path(data, tuple(err["loc"]))
-        if skip(path):
-            continue
         full = (*base, *path)
+        if not skip(path) and not any(src.is_invalid(full[:n]) for n in range(len(full), 0, -1)):
+            errors.append((err, path, rest, full))
+    extras: dict[Path_, list[str]] = {}
+    for err, path, _, _ in errors:
+        if err["type"] == "extra_forbidden" and path:
+            extras.setdefault(path[:-1], []).append(str(path[-1]))
+    for err, path, rest, full in errors:
         kind = err["type"]
         if kind == "extra_forbidden" and path:
             key = path[-1]
@@ -69,12 +119,14 @@ def report_validation(
             _add(src, diag, full, f"{prefix}unknown key {key!r}{hint}{listed}", key=True)
         elif kind == "missing":
             name = next((r for r in reversed(rest) if isinstance(r, str)), "?")
+            if difflib.get_close_matches(name, extras.get(path, []), n=1):
+                continue  # the misspelled key is reported as unknown, with the hint
             _add(src, diag, full, f"{prefix}missing required key {name!r}", key=True)
+        elif "[key]" in rest:
+            _add(src, diag, full, f"{prefix}{_message(err)}", key=True)
         else:
-            name = str(path[-1]) if path else "value"
-            msg = err["msg"]
-            got = f" (got {_short(err.get('input'))})" if "input" in err else ""
-            _add(src, diag, full, f"{prefix}{name}: {msg[0].lower()}{msg[1:]}{got}")
+            got = f" (got {_short(err.get('input'))})" if "input" in err and not _is_name_error(err) else ""
+            _add(src, diag, full, f"{prefix}{path_name(path)}: {_message(err)}{got}")
 
 
 def _add(src: Located, diag: Diagnostics, path: Path_, message: str, *, key: bool = False) -> None:

@@ -9,17 +9,27 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, WithJsonSchema
+
+IDENTIFIER = r"^[A-Za-z_][A-Za-z0-9_]*$"
 
 __all__ = ["DeviceFake", "DeviceSpec", "Recipe", "Repeat", "RepeatItem", "Step", "StepItem"]
 
 Identifier = Annotated[
     str,
     Field(
-        pattern=r"^[A-Za-z_][A-Za-z0-9_]*$",
+        pattern=IDENTIFIER,
         description="A name usable in references: letters, digits and _, not starting with a digit.",
     ),
 ]
+
+
+Condition = Annotated[
+    Any,
+    WithJsonSchema({"anyOf": [{"type": "string"}, {"type": "boolean"}, {"type": "null"}]}),
+]
+"""A ``${...}`` condition (or true/false). Typed ``Any`` here on purpose: the checker reports a
+wrong value once, as "must be a condition", instead of one error per union member."""
 
 
 class _Strict(BaseModel):
@@ -58,9 +68,7 @@ class Step(_Strict):
     with_: dict[str, Any] = Field(
         default_factory=dict, alias="with", description="Parameters of the step type; may hold ${...}."
     )
-    when: str | bool | None = Field(
-        None, description="Run the step only when this ${...} condition is true."
-    )
+    when: Condition = Field(None, description="Run the step only when this ${...} condition is true.")
     timeout_s: float | None = Field(
         None, gt=0, description="Fail the step if it runs longer than this (seconds)."
     )
@@ -71,7 +79,7 @@ class Repeat(_Strict):
     """A closed loop: run ``steps`` until ``until`` holds, at most ``max`` times."""
 
     max: int = Field(ge=1, le=10_000, description="Most iterations before giving up.")
-    until: str | bool = Field(description="${...} condition checked after each iteration.")
+    until: Condition = Field(description="${...} condition checked after each iteration.")
     steps: list[StepItem] = Field(min_length=1, description="The loop's body.")
     fail_if_not_converged: bool = Field(
         False, description="End the run failed if max iterations pass without 'until' holding."
@@ -86,7 +94,7 @@ class RepeatItem(_Strict):
         None, description="Name of the loop; ${ID.iterations} and ${ID.converged} after it."
     )
     repeat: Repeat = Field(description="The loop.")
-    when: str | bool | None = Field(None, description="Run the loop only when this holds.")
+    when: Condition = Field(None, description="Run the loop only when this holds.")
     description: str = Field("", description="What the loop is for.")
 
 

@@ -32,7 +32,7 @@ from microalign.engine.errors import (
     RunAborted,
     StepTimeout,
 )
-from microalign.engine.located_errors import report_validation
+from microalign.engine.located_errors import report_validation, validate_strict
 from microalign.engine.observe import Observers
 from microalign.engine.protocols import Camera, GroundTruth
 from microalign.engine.record import RunRecord, jsonable, new_run_dir
@@ -305,7 +305,7 @@ class Runner:
         base = (*step.path, "with")
         resolved = subst(step.with_, base)
         try:
-            return step.kind.params.model_validate(resolved)
+            return validate_strict(step.kind.params, resolved)
         except ValidationError as exc:
             diag = Diagnostics()
             report_validation(exc, resolved, base, self.c.source, diag,

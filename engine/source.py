@@ -25,7 +25,7 @@ import yaml
 from yaml.events import ScalarEvent
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
-from microalign.engine.diagnostics import Diagnostics, RecipeError
+from microalign.engine.diagnostics import Diagnostics, Problem, RecipeError
 
 __all__ = ["MAX_BYTES", "MAX_DEPTH", "MAX_NODES", "Located", "Span", "load_file", "load_text"]
 
@@ -64,6 +64,14 @@ class Located:
     keys: dict[Path_, Span] = field(default_factory=dict)
     overrides: dict[Path_, str] = field(default_factory=dict)
     """Paths set from the command line (``--set``), with the text given there."""
+    invalid: set[Path_] = field(default_factory=set)
+    """Paths whose value the loader refused (a forbidden tag, say): already reported, so later
+    checks stay quiet about them."""
+    problems: list[Problem] = field(default_factory=list)
+    """Problems found while loading that left the data usable (duplicate keys, refused tags)."""
+
+    def is_invalid(self, path: Path_) -> bool:
+        return tuple(path) in self.invalid
 
     def where(self, path: Path_, *, key: bool = False) -> Span:
         """The span of the value (or, with ``key=True``, the key) at ``path``; for a path that
@@ -137,6 +145,9 @@ def _plain_scalar(text: str) -> Any:
     return text
 
 
+_BAD = object()  # a scalar whose explicit tag does not fit its text (already reported)
+
+
 class _Builder:
     def __init__(self, file: str) -> None:
         self.out = Located(None, file)
@@ -169,12 +180,18 @@ class _Builder:
         self.out.values.setdefault(path, span)
         if node.tag not in _ALLOWED_TAGS and not node.tag.startswith("tag:yaml.org,2002:"):
             self.fail(node, f"tag {node.tag!r} is not allowed (recipes hold plain data only)")
+            self.out.invalid.add(path)
             return None
         if node.tag not in _ALLOWED_TAGS:
             self.fail(node, f"tag !!{node.tag.removeprefix(_CORE)} is not allowed; use plain values")
+            self.out.invalid.add(path)
             return None
         if isinstance(node, ScalarNode):
-            return self.scalar(node)
+            value = self.scalar(node)
+            if value is _BAD:
+                self.out.invalid.add(path)
+                return None
+            return value
         inner = active | {id(node)}
         if isinstance(node, SequenceNode):
             return [self.build(child, (*path, i), inner) for i, child in enumerate(node.value)]
@@ -199,7 +216,7 @@ class _Builder:
         }.get(kind, False)
         if not ok:
             self.fail(node, f"{text!r} is not a valid !!{kind}")
-            return None
+            return _BAD
         return float(value) if kind == "float" else value
 
     def mapping(self, node: MappingNode, path: Path_, active: frozenset[int]) -> dict[str, Any]:
@@ -210,11 +227,14 @@ class _Builder:
                 isinstance(key_node, ScalarNode) and key_node.value == "<<" and key_node.style is None
             ):
                 self.fail(key_node, "merge keys (<<) are not supported; write the keys out")
+                self.out.invalid.add(path)
                 continue
             if not isinstance(key_node, ScalarNode):
                 self.fail(key_node, "a key must be a plain string, not a list or mapping")
                 continue
             key = self.scalar(key_node)
+            if key is _BAD:
+                continue
             if not isinstance(key, str):
                 self.fail(key_node, f"key {key_node.value!r} must be a string (quote it)")
                 continue
@@ -235,11 +255,49 @@ class _Refused(Exception):
         self.message = message
 
 
-def _yaml_problem(file: str, exc: yaml.YAMLError) -> RecipeError:
-    mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+_UNCLOSED = {
+    "while parsing a flow sequence": "this '[' is never closed",
+    "while parsing a flow mapping": "this '{' is never closed",
+    "while scanning a quoted scalar": "this quoted string is never closed",
+}
+
+
+def _yaml_problem(file: str, exc: yaml.YAMLError, text: str) -> RecipeError:
+    """PyYAML's error, reworded where its own words do not tell a user what to fix, and placed
+    where the fault starts (the unclosed bracket, not the end of the file)."""
+    problem_mark = getattr(exc, "problem_mark", None)
+    context_mark = getattr(exc, "context_mark", None)
+    mark = problem_mark or context_mark
     line, col = (mark.line + 1, mark.column + 1) if mark is not None else (1, 1)
     problem = getattr(exc, "problem", None) or str(exc)
     context = getattr(exc, "context", None)
+    lines = text.splitlines()
+    if (
+        context in _UNCLOSED
+        and context_mark is not None
+        and problem_mark is not None
+        and (problem_mark.line != context_mark.line or "end" in problem)
+    ):
+        found = f" at line {problem_mark.line + 1}, column {problem_mark.column + 1}"
+        return RecipeError(
+            file, context_mark.line + 1, context_mark.column + 1,
+            f"invalid YAML: {_UNCLOSED[context]} ({problem}{found})",
+        )
+    if problem == "mapping values are not allowed here" and 0 <= line - 1 < len(lines):
+        indent = len(lines[line - 1]) - len(lines[line - 1].lstrip())
+        return RecipeError(
+            file, line, indent + 1,
+            "invalid YAML: a key where none can start: is this line indented too deep, or does a "
+            "value holding ': ' need quotes?",
+        )
+    if problem.startswith("expected <block end>") and 0 <= line - 1 < len(lines):
+        indent = len(lines[line - 1]) - len(lines[line - 1].lstrip())
+        return RecipeError(
+            file, line, indent + 1,
+            "invalid YAML: this line does not line up with the ones before it (check its indentation)",
+        )
+    if "found character '\\t'" in problem:
+        return RecipeError(file, line, col, "invalid YAML: a tab character; indent with spaces")
     if context and not context.startswith("while"):
         message = f"invalid YAML: {context}, {problem}"  # "expected a single document, but found ..."
     else:
@@ -247,16 +305,18 @@ def _yaml_problem(file: str, exc: yaml.YAMLError) -> RecipeError:
     return RecipeError(file, line, col, message)
 
 
-def load_text(text: str, file: str = "<string>") -> Located:
+def load_text(text: str, file: str = "<string>", *, lenient: bool = False) -> Located:
     """Parse YAML text into :class:`Located` data; raises :class:`RecipeError` with every
-    problem found (syntax errors stop at the first)."""
+    problem found (syntax errors stop at the first). With ``lenient=True``, problems that leave
+    the data usable (a duplicate key keeps its first value, a refused tag becomes null) are kept
+    in ``Located.problems`` instead, so that later checks can report theirs alongside."""
     if len(text.encode("utf-8", "surrogatepass")) > MAX_BYTES:
         raise RecipeError(file, 1, 1, f"file is larger than {MAX_BYTES // 1024} KiB; refusing it")
     loader = _Loader(text)
     try:
         root = loader.get_single_node()
     except yaml.YAMLError as exc:
-        raise _yaml_problem(file, exc) from None
+        raise _yaml_problem(file, exc, text) from None
     except RecursionError:
         raise RecipeError(file, 1, 1, f"nesting deeper than {MAX_DEPTH} levels") from None
     finally:
@@ -272,11 +332,13 @@ def load_text(text: str, file: str = "<string>") -> Located:
         raise RecipeError(file, s.line, s.col, refused.message) from None
     except RecursionError:
         raise RecipeError(file, 1, 1, f"nesting deeper than {MAX_DEPTH} levels") from None
-    builder.diag.raise_if_any()
+    if not lenient:
+        builder.diag.raise_if_any()
+    builder.out.problems = list(builder.diag.problems)
     return builder.out
 
 
-def load_file(path: str | Path) -> Located:
+def load_file(path: str | Path, *, lenient: bool = False) -> Located:
     """Read and parse a YAML file; unreadable, oversized or non-UTF-8 files are located errors."""
     p = Path(path)
     name = str(path)
@@ -297,4 +359,4 @@ def load_file(path: str | Path) -> Located:
         line = raw.count(b"\n", 0, exc.start) + 1
         col = exc.start - (raw.rfind(b"\n", 0, exc.start) + 1) + 1
         raise RecipeError(name, line, col, f"not UTF-8 text (byte 0x{raw[exc.start]:02x})") from None
-    return load_text(text.removeprefix("\ufeff"), name)
+    return load_text(text.removeprefix("\ufeff"), name, lenient=lenient)

@@ -3,46 +3,10 @@ guard that fails any test leaking threads."""
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 import threading
-from dataclasses import dataclass
-from pathlib import Path
 
 import pytest
-
-TESTS = Path(__file__).resolve().parent
-ROOT = TESTS.parent
-sys.path.insert(0, str(TESTS / "plugins"))
-
-
-@dataclass(frozen=True)
-class Cli:
-    returncode: int
-    stdout: str
-    stderr: str
-
-    def json(self) -> dict:
-        return json.loads(self.stdout)
-
-
-def cli_env(**extra: str) -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(TESTS / "plugins"), env.get("PYTHONPATH", "")])
-    env["MICROALIGN_PLUGINS"] = "toy_plugin"
-    env.update(extra)
-    return env
-
-
-def run_cli(*args: str, cwd: Path | None = None, timeout: float = 120, **env: str) -> Cli:
-    """Run ``microalign ARGS`` in a fresh process (the real entry point)."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "microalign.engine.cli", *args],
-        capture_output=True, text=True, cwd=cwd or ROOT, timeout=timeout, env=cli_env(**env),
-    )
-    return Cli(proc.returncode, proc.stdout, proc.stderr)
+from support import run_cli
 
 
 @pytest.fixture

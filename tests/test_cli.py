@@ -8,7 +8,7 @@ import sys
 import textwrap
 
 import pytest
-from conftest import ROOT, cli_env, run_cli
+from support import ROOT, cli_env, run_cli
 
 RECIPE = """
     name: cli demo
@@ -74,12 +74,13 @@ def test_set_errors_point_at_the_option(recipe) -> None:
     res = run_cli("validate", str(recipe), "--set", "vars.a=[1", "--set", "steps.nope.with.a=1")
     assert res.returncode == 2
     assert res.stderr.splitlines() == [
-        "--set vars.a=[1:1:8: invalid YAML: expected ',' or ']', but got '<stream end>' (while parsing a flow sequence)"
+        "--set vars.a=[1:1:8: invalid YAML: this '[' is never closed (expected ',' or ']', but got '<stream end>' "
+        "at line 1, column 3)"
     ]
     res = run_cli("validate", str(recipe), "--set", "steps.m.with.position_um=far")
     assert res.stderr.splitlines() == [
-        "--set steps.m.with.position_um=far:1:1: step 'm' (toy.move): position_um: input should be a valid number, "
-        "unable to parse string as a number (got 'far')"
+        "--set steps.m.with.position_um=far:1:1: step 'm' (toy.move): position_um: input should be a valid number "
+        "(got 'far')"
     ]
 
 

@@ -6,7 +6,7 @@ import json
 import os
 
 import pytest
-from conftest import TESTS, run_cli
+from support import TESTS, run_cli
 
 from microalign.engine.errors import PluginError
 from microalign.engine.plugins import BUILTIN_PLUGINS, load_plugins

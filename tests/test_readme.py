@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import re
 
-from conftest import ROOT, run_cli
+from support import ROOT, run_cli
 
 README = (ROOT / "README.md").read_text()
 

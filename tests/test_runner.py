@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import cli_env
+from support import cli_env
 from toy_plugin import journal_lines
 
 from microalign.engine.load import load_recipe

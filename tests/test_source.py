@@ -53,7 +53,8 @@ def test_every_key_and_value_is_located() -> None:
         ("? [1, 2]\n: v\n", "r.yaml:1:3: a key must be a plain string, not a list or mapping"),
         ("3: v\n", "r.yaml:1:1: key '3' must be a string (quote it)"),
         ("a: !!int x\n", "r.yaml:1:4: 'x' is not a valid !!int"),
-        ("a: [1, 2\n", "r.yaml:2:1: invalid YAML: expected ',' or ']', but got '<stream end>' (while parsing a flow sequence)"),
+        ("a: [1, 2\n", "r.yaml:1:4: invalid YAML: this '[' is never closed (expected ',' or ']', but got "
+         "'<stream end>' at line 2, column 1)"),
         ("a: 1\n---\nb: 2\n", "r.yaml:2:1: invalid YAML: expected a single document in the stream, but found another document"),
     ],
 )
