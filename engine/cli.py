@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -136,6 +138,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise MicroalignError(f"{args.run_dir}: no recording (run.rrd) found")
     if not args.web:
         return open_viewer(rrd)
+
+    def terminate(_sig: int, _frame: Any) -> None:
+        raise KeyboardInterrupt  # leave the with-block: the viewer and the file server stop
+
+    signal.signal(signal.SIGTERM, terminate)
     with serve_web(rrd, args.web_port, args.data_port) as server:
         server.wait_ready(30.0)
         print(server.url, flush=True)
@@ -154,6 +161,8 @@ COMMANDS = {"run": cmd_run, "validate": cmd_validate, "plugins": cmd_plugins,
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    # plugins report through logging (the recorder: "no display", "viewer unreachable")
+    logging.basicConfig(level=logging.WARNING, format="warning: %(message)s", stream=sys.stderr)
     try:
         return int(COMMANDS[args.command](args))
     except KeyboardInterrupt:

@@ -3,10 +3,15 @@ guard that fails any test leaking threads."""
 
 from __future__ import annotations
 
+import os
+import subprocess
 import threading
+from pathlib import Path
 
 import pytest
 from support import run_cli
+
+from microalign.engine.viewer import rerun_executable
 
 
 @pytest.fixture
@@ -24,6 +29,22 @@ def plugins():
 @pytest.fixture
 def registry(plugins):
     return plugins.registry
+
+
+@pytest.fixture(scope="session")
+def rerun_home(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A HOME where ``rerun analytics disable`` ran once: no first-run notice, the user's own
+    configuration untouched."""
+    home = tmp_path_factory.mktemp("rerun-home")
+    subprocess.run([str(rerun_executable()), "analytics", "disable"], env={"HOME": str(home)},
+                   capture_output=True, check=True, timeout=60)
+    return home
+
+
+@pytest.fixture(scope="session")
+def rerun_env(rerun_home: Path) -> dict[str, str]:
+    """The environment for running ``rerun`` or ``microalign`` processes under that HOME."""
+    return dict(os.environ, HOME=str(rerun_home))
 
 
 @pytest.fixture(autouse=True)

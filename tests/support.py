@@ -26,6 +26,21 @@ class Cli:
         return json.loads(self.stdout)
 
 
+def rrd_cli(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
+    """Run Rerun's own ``rerun rrd ARGS`` (verify, print, stats, ...)."""
+    from microalign.engine.viewer import rerun_executable
+
+    return subprocess.run([str(rerun_executable()), "rrd", *args], env=env,
+                          capture_output=True, text=True, timeout=60)
+
+
+def assert_verifies(env: dict[str, str], rrd: Path) -> None:
+    """``rerun rrd verify`` accepts the file."""
+    out = rrd_cli(env, "verify", str(rrd))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "1 file verified without error." in out.stdout + out.stderr
+
+
 def cli_env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(TESTS / "plugins"), env.get("PYTHONPATH", "")])
