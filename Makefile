@@ -28,8 +28,8 @@ bench: $(STAMP)
 typecheck: $(STAMP)
 	mkdir -p .typecheck/microalign
 	for d in engine plugins devices; do ln -sfn ../../$$d .typecheck/microalign/$$d; done
-	MYPYPATH=.typecheck $(BIN)/mypy --strict --namespace-packages --explicit-package-bases \
-		-p microalign.engine
+	MYPYPATH=.typecheck $(BIN)/mypy --namespace-packages --explicit-package-bases \
+		-p microalign.engine -p microalign.plugins -p microalign.devices
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -470,7 +470,8 @@ class _Checker:
             vars=raw_vars if isinstance(raw_vars, dict) else {},
             devices=devices,
             calibration=calibration if isinstance(calibration, str) else None,
-            steps=self.salvage_items(data.get("steps")),
+            # placeholders (_Broken) stand in for items of the wrong shape: model_construct on purpose
+            steps=self.salvage_items(data.get("steps")),  # type: ignore[arg-type]
             outputs=raw_outputs if isinstance(raw_outputs, dict) else {},
         )
 
@@ -488,7 +489,8 @@ class _Checker:
             if isinstance(loop, dict) and isinstance(loop.get("steps"), list):
                 body = Repeat.model_construct(
                     max=loop["max"] if isinstance(loop.get("max"), int) and loop["max"] >= 1 else 1,
-                    until=loop.get("until", True), steps=self.salvage_items(loop["steps"]),
+                    until=loop.get("until", True),
+                    steps=self.salvage_items(loop["steps"]),  # type: ignore[arg-type]
                     fail_if_not_converged=False,
                 )
                 items.append(RepeatItem.model_construct(id=ident, repeat=body, when=entry.get("when"), description=""))

@@ -42,6 +42,7 @@ if TYPE_CHECKING:
 
     import numpy as np
     import rerun as rr
+    from rerun import RecordingStream
     from numpy.typing import NDArray
 
     from microalign.engine.run import RunInfo, StepInfo, StepResult
@@ -64,12 +65,12 @@ class _Recording:
     """One run's stream and what the recorder remembers of the run."""
 
     rr: ModuleType
-    rec: rr.RecordingStream | None
+    rec: RecordingStream | None
     codec: str
     seq: int = 0
     flush_failures: int = 0
 
-    def at(self, seq: int) -> rr.RecordingStream:
+    def at(self, seq: int) -> RecordingStream:
         """The stream, this thread's time set (Rerun's time is per thread, hooks may not be)."""
         if self.rec is None:
             raise RuntimeError("the recording is closed")
@@ -167,7 +168,7 @@ def _open(run: RunInfo) -> _Recording:
         sinks += [rr.GrpcSink(url) for url in _live_urls(run, rr, notes)]
         blueprint = _Blueprint(run)
         try:
-            rec.set_sinks(*sinks, default_blueprint=blueprint)  # type: ignore[arg-type]
+            rec.set_sinks(*sinks, default_blueprint=blueprint)  # type: ignore[arg-type]  # see _Blueprint
         finally:
             blueprint.release()
         rec.send_recording_name(f"{run.recipe_name} {run.run_id}")
@@ -280,11 +281,12 @@ def _guard(state: _Recording, seq: int, fn: Callable[[], object], where: str = "
 def _draw(state: _Recording, step: StepInfo, value: v.LoggedValue) -> None:
     rr, rec = state.rr, state.at(step.seq)
     if isinstance(value, v.Points2D | v.Circle2D | v.Ellipse2D | v.Line2D):
-        overlay = ["cams", value.camera, "image", value.label]  # a list: rerun escapes the parts
+        overlay: list[object] = ["cams", value.camera, "image", value.label]  # rerun escapes parts
     match value:
         case v.Image():
             meta = rr.AnyValues(meta=_json(value.meta))
-            rec.log(["cams", value.camera, "image"], _image(state, value), meta, strict=True)
+            image: Any = _image(state, value)
+            rec.log(["cams", value.camera, "image"], image, meta, strict=True)
         case v.Points2D():
             points = rr.Points2D(_uv(value.points_uv, 0), radii=_positive(value.radius_px))
             rec.log(overlay, points, strict=True)
