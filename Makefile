@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/microalign run recipes/demo.yaml --dry-run
+	$(BIN)/microalign run recipes/bench_tour.yaml --dry-run
 
 test: $(STAMP) typecheck
 	$(BIN)/lint-imports
