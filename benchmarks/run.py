@@ -62,19 +62,22 @@ def engine_overhead() -> dict[str, float]:
             kind.run(ctx, params)
         return time.perf_counter() - t0
 
-    rounds = 3
+    rounds = 5
     e_noop, p_noop, e_meas, p_meas = [], [], [], []
-    n_meas = 2_000
+    n_meas = 1_000
     for _ in range(rounds):
         e_noop.append(engine("bench.noop", N_STEPS))
         p_noop.append(plain(noop, N_STEPS))
         e_meas.append(engine("bench.measure", n_meas))
         p_meas.append(plain(measure, n_meas))
-    overhead_us = (min(e_noop) - min(p_noop)) / N_STEPS * 1e6
+    # each round runs the engine and the plain loop back to back: the median of the per-round
+    # figures is robust to the other tenants of a shared machine
+    overhead_us = statistics.median((e - p) / N_STEPS * 1e6 for e, p in zip(e_noop, p_noop, strict=True))
+    ratio = statistics.median(e / p for e, p in zip(e_meas, p_meas, strict=True))
     return {
         "engine_overhead_us_per_step": round(overhead_us, 2),
-        "engine_ratio_vs_plain": round(min(e_meas) / min(p_meas), 4),
-        "engine_measure_step_ms": round(min(p_meas) / n_meas * 1e3, 3),
+        "engine_ratio_vs_plain": round(ratio, 4),
+        "engine_measure_step_ms": round(statistics.median(p_meas) / n_meas * 1e3, 3),
     }
 
 

@@ -71,12 +71,16 @@ def _default(value: Any) -> Any:
     return converted
 
 
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_default)
+
+
 class RunRecord:
     """Writes a run's folder. Every method is safe to call after a failure."""
 
     def __init__(self, run_dir: Path) -> None:
         self.dir = run_dir
-        self._events: IO[str] | None = open(run_dir / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        # unbuffered: each event is one write() to the OS, so a killed process loses nothing
+        self._events: IO[bytes] | None = open(run_dir / "events.jsonl", "ab", buffering=0)  # noqa: SIM115
         self._t0 = time.perf_counter()
 
     def write_recipe(self, data: Any, source_text: str | None = None) -> None:
@@ -92,13 +96,12 @@ class RunRecord:
         """Append one event and flush it to the OS (a killed process loses nothing written)."""
         if self._events is None:
             return
-        obj = {"t_s": round(time.perf_counter() - self._t0, 6), "event": event, **fields}
+        obj = {"t_s": time.perf_counter() - self._t0, "event": event, **fields}
         try:  # fast path: plain data
-            line = json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_default)
+            line = _ENCODER.encode(obj)
         except ValueError:  # NaN or infinity somewhere: spell them as strings
             line = json.dumps(jsonable(obj), separators=(",", ":"))
-        self._events.write(line + "\n")
-        self._events.flush()
+        self._events.write((line + "\n").encode("utf-8"))
 
     def write_summary(self, summary: Mapping[str, Any]) -> None:
         tmp = self.dir / "summary.json.tmp"

@@ -207,7 +207,7 @@ class Runner:
     def run_step(self, step: CompiledStep, iteration: tuple[int, ...]) -> None:
         info = StepInfo(step.id, step.kind.name, self.seq, iteration)
         self.seq += 1
-        if not self.condition(step.when, (*step.path, "when")):
+        if step.when is not None and not self.condition(step.when, (*step.path, "when")):
             self.outputs.pop(step.id, None)
             self.step_status[step.id] = "skipped"
             self.record.event("step_skipped", step=step.id, seq=info.seq)
@@ -221,7 +221,10 @@ class Runner:
         self.obs.step_started(self.info, info)
         t0 = time.perf_counter()
         try:
-            with _alarm(step.timeout_s, step.id):
+            if step.timeout_s:
+                with _alarm(step.timeout_s, step.id):
+                    result = step.kind.run(ctx, params)
+            else:
                 result = step.kind.run(ctx, params)
             if not isinstance(result, step.kind.outputs):
                 raise PluginError(
@@ -236,7 +239,7 @@ class Runner:
         self.outputs[step.id] = outputs
         self.step_status[step.id] = "ok"
         self.record.event("step_finished", step=step.id, seq=info.seq, status="ok",
-                          duration_s=round(duration, 6), outputs=outputs)
+                          duration_s=duration, outputs=outputs)
         self.obs.step_finished(self.info, info, StepResult("ok", duration, outputs))
 
     def step_failed(self, step: CompiledStep, info: StepInfo, exc: BaseException, duration: float) -> None:

@@ -42,8 +42,8 @@ if TYPE_CHECKING:
 
     import numpy as np
     import rerun as rr
-    from rerun import RecordingStream
     from numpy.typing import NDArray
+    from rerun import RecordingStream
 
     from microalign.engine.run import RunInfo, StepInfo, StepResult
 
