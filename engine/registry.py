@@ -128,12 +128,7 @@ class Registry:
                 f"plugin {plugin!r} registered {kind!r} as a step: expected a StepType "
                 "(decorate the run function with @step(...))"
             )
-        old = self.steps.get(kind.name)
-        if old is not None:
-            raise PluginError(
-                f"step type {kind.name!r} is registered twice: by {old.plugin!r} and {kind.plugin or plugin!r}"
-            )
-        self.steps[kind.name] = kind
+        _add(self.steps, kind, plugin, "step")
 
     def register_device(self, kind: DeviceType | type, plugin: str = "") -> None:
         """Add a device type (a :class:`DeviceType` or a class decorated with @device)."""
@@ -143,11 +138,16 @@ class Registry:
                 f"plugin {plugin!r} registered {kind!r} as a device: expected a class decorated "
                 "with @device(...) or a DeviceType"
             )
-        old = self.devices.get(resolved.name)
-        if old is not None:
-            raise PluginError(
-                f"device type {resolved.name!r} is registered twice: by {old.plugin!r} and "
-                f"{resolved.plugin or plugin!r}"
-            )
-        self.devices[resolved.name] = resolved
+        _add(self.devices, resolved, plugin, "device")
 
+
+K = TypeVar("K", StepType, DeviceType)
+
+
+def _add(table: dict[str, K], kind: K, plugin: str, what: str) -> None:
+    old = table.get(kind.name)
+    if old is not None:
+        raise PluginError(
+            f"{what} type {kind.name!r} is registered twice: by {old.plugin!r} and {kind.plugin or plugin!r}"
+        )
+    table[kind.name] = kind

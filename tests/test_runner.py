@@ -250,3 +250,20 @@ def test_observer_failure_is_contained(tmp_path, plugins) -> None:
     assert result.status == "succeeded"
     assert seen == ["observer 'broken-observer' failed in microalign_step_finished (RuntimeError: observer bug); "
                     "it is detached for the rest of the run"]
+
+
+def test_steps_cannot_reach_the_ground_truth(tmp_path) -> None:
+    from microalign.devices.sim.plugins import SimBench
+    from microalign.engine.clock import FakeClock
+    from microalign.engine.context import DeviceContext, StepContext, StepLogger
+    from microalign.engine.errors import MicroalignError
+    from microalign.engine.protocols import GroundTruth
+    from microalign.engine.run import StepInfo
+
+    devices: dict[str, object] = {}
+    bench = SimBench(SimBench.device_type.params(), DeviceContext("bench", devices, FakeClock(), tmp_path))
+    devices["bench"] = bench
+    assert isinstance(bench, GroundTruth)
+    ctx = StepContext(StepInfo("peek", "toy.add", 0), devices, FakeClock(), StepLogger(lambda v: None), tmp_path)
+    with pytest.raises(MicroalignError, match="device 'bench' holds the simulation's ground truth"):
+        ctx.device("bench", object)
