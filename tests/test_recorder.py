@@ -308,7 +308,8 @@ def grpc_server(rerun_env: dict[str, str]) -> Iterator[tuple[subprocess.Popen[by
         except OSError:
             time.sleep(0.05)
     yield server, port
-    os.killpg(server.pid, 9)
+    with contextlib.suppress(ProcessLookupError):  # the test may have killed it already
+        os.killpg(server.pid, 9)
     server.wait()
 
 
