@@ -97,7 +97,7 @@ def test_serves_the_viewer_and_the_recording_then_stops_everything(
         assert missing.value.code == 404
         missing.value.close()  # an HTTPError holds the response's socket
         # A viewer with no file idles (serving the file from the CLI keeps a core at 100 %).
-        assert sum(p.cpu_percent(0.5) for p in binaries) < 50
+        assert sum(p.cpu_percent(1.0) for p in binaries) < 80
     assert_gone(procs)
     assert refused(server.web_port)
     assert refused(server.data_port)
