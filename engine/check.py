@@ -328,23 +328,17 @@ class _Checker:
                 bad.add(tp)
                 before = len(self.diag.problems)
 
-        def subst(v: Any, p: Path_) -> Any:
-            if isinstance(v, expr.Template) and p not in bad:
-                try:
-                    return _render(v, lambda r: _walk(self.vars[str(r.path[1])], r.path[2:]))
-                except (expr.ExprError, KeyError, IndexError, TypeError) as exc:
-                    self.err(p, f"cannot evaluate this: {getattr(exc, 'message', exc)}")
-                    bad.add(p)
-                    return None
-            if isinstance(v, expr.Template):
+        def fill(t: expr.Template, p: Path_) -> Any:
+            if p in bad:
                 return None
-            if isinstance(v, dict):
-                return {k: subst(x, (*p, k)) for k, x in v.items()}
-            if isinstance(v, list):
-                return [subst(x, (*p, i)) for i, x in enumerate(v)]
-            return v
+            try:
+                return expr.render(t, lambda r: _walk(self.vars[str(r.path[1])], r.path[2:]))
+            except (expr.ExprError, KeyError, IndexError, TypeError) as exc:
+                self.err(p, f"cannot evaluate this: {getattr(exc, 'message', exc)}")
+                bad.add(p)
+                return None
 
-        resolved = subst(tree, path)
+        resolved = expr.substitute(tree, path, fill)
         return (resolved if isinstance(resolved, dict) else {}), bad
 
     def check_device_ref(
@@ -552,16 +546,6 @@ def _walk(value: Any, rest: tuple[str | int, ...]) -> Any:
     for part in rest:
         value = value[part]
     return value
-
-
-def _render(t: expr.Template, lookup: Callable[[expr.Ref], Any]) -> Any:
-    if t.whole is not None:
-        return expr.evaluate(t.whole, lookup)
-    return "".join(p if isinstance(p, str) else _fmt(expr.evaluate(p[0], lookup)) for p in t.parts)
-
-
-def _fmt(value: Any) -> str:
-    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 _TYPE_WORDS = {str: "string", int: "number", float: "number", bool: "boolean", list: "list"}

@@ -38,6 +38,8 @@ __all__ = [
     "parse",
     "parse_template",
     "refs",
+    "render",
+    "substitute",
 ]
 
 Type = Literal["number", "integer", "boolean", "string", "array", "object", "null", "any"]
@@ -458,3 +460,26 @@ def infer(node: Node, ref_type: Callable[[Ref], Type]) -> Type:
     if "any" in (lt, rt):
         return "any"
     return "integer" if lt == rt == "integer" and op != "/" else "number"
+
+
+def render(t: Template, lookup: Callable[[Ref], Any]) -> Any:
+    """A template's value: the expression's own value when the string is one ``${...}``, else
+    the text with each ``${...}`` formatted (floats with ``%g``)."""
+    if t.whole is not None:
+        return evaluate(t.whole, lookup)
+    return "".join(p if isinstance(p, str) else _fmt(evaluate(p[0], lookup)) for p in t.parts)
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def substitute(tree: Any, path: tuple[Any, ...], fill: Callable[[Template, tuple[Any, ...]], Any]) -> Any:
+    """A copy of a data tree with each :class:`Template` leaf replaced by ``fill(t, path)``."""
+    if isinstance(tree, Template):
+        return fill(tree, path)
+    if isinstance(tree, dict):
+        return {k: substitute(v, (*path, k), fill) for k, v in tree.items()}
+    if isinstance(tree, list):
+        return [substitute(v, (*path, i), fill) for i, v in enumerate(tree)]
+    return tree

@@ -83,7 +83,6 @@ class Runner:
         self.seq = 0
         self.aborted = False
         self.error: dict[str, Any] | None = None
-        self.loops: dict[str, dict[str, Any]] = {}
 
     # ------------------------------------------------------------------ entry point
     def run(self) -> RunResult:
@@ -196,7 +195,6 @@ class Runner:
         self.record.event("repeat_finished", id=loop.id, iterations=k, converged=converged)
         if loop.id is not None:
             self.outputs[loop.id] = {"iterations": k, "converged": converged}
-            self.loops[loop.id] = self.outputs[loop.id]
         if not converged:
             msg = f"repeat {loop.id or ''} reached max={loop.max} without its 'until' holding"
             self.record.event("warning", message=msg)
@@ -289,24 +287,13 @@ class Runner:
 
     def evaluate(self, t: expr.Template, path: tuple[Any, ...]) -> Any:
         try:
-            if t.whole is not None:
-                return expr.evaluate(t.whole, self.lookup)
-            return "".join(p if isinstance(p, str) else _fmt(expr.evaluate(p[0], self.lookup)) for p in t.parts)
+            return expr.render(t, self.lookup)
         except expr.ExprError as exc:
             raise self.located(path, exc.message) from None
 
     def params(self, step: CompiledStep) -> BaseModel:
-        def subst(v: Any, p: tuple[Any, ...]) -> Any:
-            if isinstance(v, expr.Template):
-                return self.evaluate(v, p)
-            if isinstance(v, dict):
-                return {k: subst(x, (*p, k)) for k, x in v.items()}
-            if isinstance(v, list):
-                return [subst(x, (*p, i)) for i, x in enumerate(v)]
-            return v
-
         base = (*step.path, "with")
-        resolved = subst(step.with_, base)
+        resolved = expr.substitute(step.with_, base, self.evaluate)
         try:
             return validate_strict(step.kind.params, resolved)
         except ValidationError as exc:
@@ -390,10 +377,6 @@ def _device_order(specs: Mapping[str, CompiledDevice]) -> list[str]:
     for name in specs:
         visit(name)
     return order
-
-
-def _fmt(value: Any) -> str:
-    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def _brief(value: LoggedValue) -> dict[str, Any]:
