@@ -59,3 +59,13 @@ def test_duplicate_and_malformed_registrations() -> None:
         reg.register_step(lambda ctx, p: None, "bad")  # type: ignore[arg-type]
     with pytest.raises(PluginError, match=r"plugin 'bad' registered <class 'int'> as a device"):
         reg.register_device(int, "bad")
+
+
+def test_public_names_resolve_lazily() -> None:
+    import microalign.engine as engine
+
+    assert sorted(engine.__all__) == sorted(engine._WHERE)
+    for name in engine.__all__:
+        assert getattr(engine, name) is not None
+    with pytest.raises(AttributeError, match="has no attribute 'nope'"):
+        _ = engine.nope
