@@ -12,84 +12,28 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from pydantic import BaseModel, TypeAdapter, ValidationError
+from pydantic import BaseModel, ValidationError
 
 from microalign.engine import expr
+from microalign.engine.compiled import Compiled, CompiledDevice, CompiledRepeat, CompiledStep, Mode
 from microalign.engine.diagnostics import Diagnostics
 from microalign.engine.located_errors import report_validation, validate_strict
-from microalign.engine.recipe import DeviceFake, DeviceSpec, Recipe, Repeat, RepeatItem, Step, StepItem
-from microalign.engine.registry import DeviceType, Registry, StepType, device_refs
+from microalign.engine.recipe import DeviceSpec, Recipe, RepeatItem, Step
+from microalign.engine.registry import DeviceType, Registry, device_refs
+from microalign.engine.salvage import Item, Placeholder, fields_of, model_at, salvage
 from microalign.engine.schema_types import SchemaNode, fits, type_of_value
 from microalign.engine.source import Located, Path_
 
-__all__ = ["Compiled", "CompiledDevice", "CompiledRepeat", "CompiledStep", "check"]
+__all__ = ["Compiled", "check"]
 
-Mode = str  # "real" or "fake"
 M = TypeVar("M", bound=BaseModel)
 REPEAT_OUTPUTS = SchemaNode(
     {"type": "object", "properties": {"iterations": {"type": "integer"}, "converged": {"type": "boolean"}}}
 )
 UNKNOWN = SchemaNode({})
-_ITEM = TypeAdapter(StepItem)
-
-
-@dataclass(frozen=True)
-class CompiledStep:
-    id: str
-    kind: StepType
-    with_: Any
-    """The ``with:`` tree, strings with ``${...}`` replaced by :class:`expr.Template`."""
-    static_params: BaseModel | None
-    """The validated params when ``with:`` holds no reference (validated once)."""
-    when: expr.Template | bool | None
-    timeout_s: float | None
-    path: Path_
-
-
-@dataclass(frozen=True)
-class CompiledRepeat:
-    id: str | None
-    max: int
-    until: expr.Template | bool
-    body: tuple[CompiledStep | CompiledRepeat, ...]
-    when: expr.Template | bool | None
-    fail_if_not_converged: bool
-    path: Path_
-
-
-@dataclass(frozen=True)
-class CompiledDevice:
-    name: str
-    kind: DeviceType
-    params: BaseModel
-
-
-@dataclass
-class Compiled:
-    recipe: Recipe
-    source: Located
-    steps: tuple[CompiledStep | CompiledRepeat, ...]
-    devices: dict[Mode, dict[str, CompiledDevice]]
-    """Devices per mode: ``"real"`` (``use``) and ``"fake"`` (what ``--dry-run`` opens)."""
-    outputs: dict[str, Any]
-    calibration: Path | None
-    ids: dict[str, str] = field(default_factory=dict)
-    """Step id -> step type (``"repeat"`` for loops)."""
-
-
-@dataclass(frozen=True)
-class _Broken:
-    """A step-list item whose shape is wrong (already reported): its id, if any, is known to
-    exist, so references to it do not pile up more errors."""
-
-    id: str | None
-
-
-Item = Step | RepeatItem | _Broken
 
 
 def _fields(model: type[BaseModel]) -> list[str]:
@@ -365,7 +309,7 @@ class _Checker:
         out: list[CompiledStep | CompiledRepeat] = []
         for i, item in enumerate(items):
             p = (*path, i)
-            if isinstance(item, _Broken):
+            if isinstance(item, Placeholder):
                 if item.id is not None:
                     scope[item.id] = UNKNOWN
                 continue
@@ -444,54 +388,6 @@ class _Checker:
             if isinstance(item, RepeatItem):
                 self.collect_ids(list(item.repeat.steps), (*p, "repeat", "steps"))
 
-    # ---------------------------------------------------------------- salvage
-    def salvage(self, data: dict[str, Any]) -> Recipe:
-        """The parts of a recipe whose shape is right (the rest was reported): enough to go on
-        checking references, types and devices."""
-        raw_vars = data.get("vars")
-        raw_devices = data.get("devices")
-        devices: dict[str, DeviceSpec] = {}
-        for name, raw in (raw_devices.items() if isinstance(raw_devices, dict) else []):
-            try:
-                devices[name] = validate_strict(DeviceSpec, raw)
-            except ValidationError:
-                self.broken_devices.add(name)
-        raw_outputs = data.get("outputs")
-        calibration = data.get("calibration")
-        return Recipe.model_construct(
-            name=str(data.get("name") or "?"),
-            description="",
-            vars=raw_vars if isinstance(raw_vars, dict) else {},
-            devices=devices,
-            calibration=calibration if isinstance(calibration, str) else None,
-            # placeholders (_Broken) stand in for items of the wrong shape: model_construct on purpose
-            steps=self.salvage_items(data.get("steps")),  # type: ignore[arg-type]
-            outputs=raw_outputs if isinstance(raw_outputs, dict) else {},
-        )
-
-    def salvage_items(self, raw: Any) -> list[Item]:
-        items: list[Item] = []
-        for entry in raw if isinstance(raw, list) else []:
-            try:
-                items.append(_ITEM.validate_json(_dumps(entry), strict=True))
-                continue
-            except ValidationError:
-                pass
-            ident = entry.get("id") if isinstance(entry, dict) else None
-            ident = ident if isinstance(ident, str) else None
-            loop = entry.get("repeat") if isinstance(entry, dict) else None
-            if isinstance(loop, dict) and isinstance(loop.get("steps"), list):
-                body = Repeat.model_construct(
-                    max=loop["max"] if isinstance(loop.get("max"), int) and loop["max"] >= 1 else 1,
-                    until=loop.get("until", True),
-                    steps=self.salvage_items(loop["steps"]),  # type: ignore[arg-type]
-                    fail_if_not_converged=False,
-                )
-                items.append(RepeatItem.model_construct(id=ident, repeat=body, when=entry.get("when"), description=""))
-            else:
-                items.append(_Broken(ident))
-        return items
-
 
 def _skip_within(base: Path_, dynamic: set[Path_]) -> Callable[[Path_], bool]:
     """Skip validation errors at (or around) values that are references or broken ones: their
@@ -499,47 +395,10 @@ def _skip_within(base: Path_, dynamic: set[Path_]) -> Callable[[Path_], bool]:
     return lambda q: bool(q) and any(_overlap((*base, *q), d) for d in dynamic)
 
 
-def _dumps(value: Any) -> str:
-    import json
-
-    return json.dumps(value, allow_nan=True)
-
-
 def _overlap(a: Path_, b: Path_) -> bool:
     """Whether one path lies inside the other (an error at a list holding a reference, say)."""
     n = min(len(a), len(b))
     return a[:n] == b[:n]
-
-
-def _child(value: Any, key: str | int) -> Any:
-    if isinstance(value, dict):
-        return value.get(key)
-    if isinstance(value, list) and isinstance(key, int) and -len(value) <= key < len(value):
-        return value[key]
-    return None
-
-
-def _model_at(data: Any, path: Path_) -> type[BaseModel] | None:
-    """The recipe model that validates the mapping at ``path`` (for "did you mean" hints)."""
-    model: type[BaseModel] | None = Recipe
-    cur = data
-    parts = list(path)
-    while parts and model is not None:
-        part = parts.pop(0)
-        cur = _child(cur, part)
-        if model is Recipe and part == "devices" and parts:
-            cur = _child(cur, parts.pop(0))
-            model = DeviceSpec
-        elif model is DeviceSpec and part == "fake":
-            model = DeviceFake
-        elif model in (Recipe, Repeat) and part == "steps" and parts:
-            cur = _child(cur, parts.pop(0))
-            model = RepeatItem if isinstance(cur, dict) and "repeat" in cur else Step
-        elif model is RepeatItem and part == "repeat":
-            model = Repeat
-        else:
-            model = None
-    return model
 
 
 def _walk(value: Any, rest: tuple[str | int, ...]) -> Any:
@@ -563,9 +422,9 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
         word = _TYPE_WORDS.get(type(data), type(data).__name__)
         c.err((), f"a recipe is a mapping of keys (name, steps, ...), not a {word}")
         c.diag.raise_if_any()
-    recipe = c.validate(Recipe, data, (), fields_at=lambda p: _fields_of(_model_at(data, p)))
+    recipe = c.validate(Recipe, data, (), fields_at=lambda p: fields_of(model_at(data, p)))
     if recipe is None:
-        recipe = c.salvage(data)
+        recipe, c.broken_devices = salvage(data)
     c.vars = dict(recipe.vars)
     c.check_vars(data.get("vars"))
     items: list[Item] = list(recipe.steps)
@@ -586,7 +445,3 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
             c.err(("calibration",), f"calibration file {recipe.calibration!r} not found (looked at {calibration})")
     c.diag.raise_if_any()
     return Compiled(recipe, src, steps, devices, outputs, calibration, c.ids)
-
-
-def _fields_of(model: type[BaseModel] | None) -> list[str] | None:
-    return _fields(model) if model is not None else None

@@ -7,12 +7,9 @@ every device gets ``stop()`` then ``close()``, ``summary.json`` is written, obse
 
 from __future__ import annotations
 
-import contextlib
-import signal
-import threading
 import time
 import traceback
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,8 +17,8 @@ from typing import Any
 from pydantic import BaseModel, ValidationError
 
 from microalign.engine import expr
-from microalign.engine.check import Compiled, CompiledDevice, CompiledRepeat, CompiledStep
 from microalign.engine.clock import Clock, RealClock
+from microalign.engine.compiled import Compiled, CompiledDevice, CompiledRepeat, CompiledStep
 from microalign.engine.context import DeviceContext, StepContext, StepLogger
 from microalign.engine.diagnostics import Diagnostics, RecipeError
 from microalign.engine.errors import (
@@ -38,6 +35,7 @@ from microalign.engine.protocols import Camera, GroundTruth
 from microalign.engine.record import RunRecord, jsonable, new_run_dir
 from microalign.engine.registry import device_refs
 from microalign.engine.run import RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
+from microalign.engine.signals import abort_on_sigterm, no_interrupts, step_alarm
 from microalign.engine.values import LoggedValue
 
 __all__ = ["RunResult", "Runner"]
@@ -100,7 +98,7 @@ class Runner:
         status: RunStatus = "failed"
         truth_initial: dict[str, Any] = {}
         started = False
-        with _signals(self):
+        with abort_on_sigterm(self.abort):
             try:
                 self.open_devices(specs)
                 truth_initial = self.truth()
@@ -118,9 +116,13 @@ class Runner:
                 status = "failed"
                 self.error = self.error or {"kind": type(exc).__name__, "message": str(exc)}
             finally:
-                with _no_interrupts():
+                with no_interrupts():
                     summary = self.finish(status, truth_initial, time.perf_counter() - t0, started)
         return RunResult(run_dir, summary["status"], summary)
+
+    def abort(self) -> None:
+        """Ask the running step to stop at its next ``check_cancelled()``."""
+        self.aborted = True
 
     # ------------------------------------------------------------------ devices
     def open_devices(self, specs: Mapping[str, CompiledDevice]) -> None:
@@ -220,7 +222,7 @@ class Runner:
         t0 = time.perf_counter()
         try:
             if step.timeout_s:
-                with _alarm(step.timeout_s, step.id):
+                with step_alarm(step.timeout_s, step.id):
                     result = step.kind.run(ctx, params)
             else:
                 result = step.kind.run(ctx, params)
@@ -390,56 +392,3 @@ def _brief(value: LoggedValue) -> dict[str, Any]:
         else:
             out[name] = v
     return out
-
-
-@contextlib.contextmanager
-def _alarm(timeout_s: float | None, step_id: str) -> Iterator[None]:
-    """Interrupt the step after ``timeout_s`` of wall time (main thread only; elsewhere the
-    step's cooperative ``check_cancelled()`` enforces it on the run's clock)."""
-    if not timeout_s or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def fire(_sig: int, _frame: Any) -> None:
-        raise StepTimeout(f"step {step_id!r} ran over its timeout_s={timeout_s}")
-
-    old = signal.signal(signal.SIGALRM, fire)
-    signal.setitimer(signal.ITIMER_REAL, timeout_s)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
-
-
-@contextlib.contextmanager
-def _signals(runner: Runner) -> Iterator[None]:
-    """SIGTERM aborts like SIGINT (KeyboardInterrupt) does."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def term(_sig: int, _frame: Any) -> None:
-        runner.aborted = True
-        raise RunAborted("run aborted (SIGTERM)")
-
-    old = signal.signal(signal.SIGTERM, term)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-@contextlib.contextmanager
-def _no_interrupts() -> Iterator[None]:
-    """Clean-up must finish: a second Ctrl-C while devices stop is ignored."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    old_term = signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
