@@ -25,13 +25,14 @@ def bench_render(rounds: int = 4) -> dict[str, float]:
     devices["bench"] = bench
     cams, stages, focus = {}, {}, {}
     for c in ("L", "R"):
-        cams[c] = SimCamera(SimCamera.device_type.params(camera=c),
-                            DeviceContext(f"cam_{c}", devices, clock, Path(".")))
-        stages[c] = SimFocusStage(SimFocusStage.device_type.params(camera=c),
-                                  DeviceContext(f"focus_{c}", devices, clock, Path(".")))
+        cams[c] = SimCamera(
+            SimCamera.device_type.params(camera=c), DeviceContext(f"cam_{c}", devices, clock, Path("."))
+        )
+        stages[c] = SimFocusStage(
+            SimFocusStage.device_type.params(camera=c), DeviceContext(f"focus_{c}", devices, clock, Path("."))
+        )
         t = bench.truth()["cameras"][c]
-        focus[c] = (t["focus_equator_um"] + 0.5, t["focus_hole_um"] - 2.0,
-                    t["focus_tube_tip_um"] + 20.0)
+        focus[c] = (t["focus_equator_um"] + 0.5, t["focus_hole_um"] - 2.0, t["focus_tube_tip_um"] + 20.0)
     times: list[float] = []
     for r in range(rounds + 1):
         for c in ("L", "R"):

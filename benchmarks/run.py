@@ -45,8 +45,13 @@ def engine_overhead() -> dict[str, float]:
 
     def engine(use: str, n: int) -> float:
         compiled = load_recipe(_recipe(tmp / f"{use}.yaml", use, n), plugins.registry)
-        runner = Runner(compiled, Observers(plugins.pm), dry_run=True, logs_dir=tmp / "logs",
-                        recording=RecordingOptions(enabled=False))
+        runner = Runner(
+            compiled,
+            Observers(plugins.pm),
+            dry_run=True,
+            logs_dir=tmp / "logs",
+            recording=RecordingOptions(enabled=False),
+        )
         t0 = time.perf_counter()
         result = runner.run()
         elapsed = time.perf_counter() - t0
@@ -118,8 +123,12 @@ def main() -> int:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             versions[dist] = None
-    figures["machine"] = {"cores": os.cpu_count(), "python": platform.python_version(),
-                          "platform": platform.platform(), "packages": versions}
+    figures["machine"] = {
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "packages": versions,
+    }
     figures["when"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     out = ROOT / "logs" / "bench.json"
     out.parent.mkdir(exist_ok=True)

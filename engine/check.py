@@ -75,15 +75,28 @@ class _Checker:
         self.diag.extend(self.src.error(path, message, key=key, offset=offset))
 
     def validate(
-        self, model: type[M], data: Any, base: Path_, *, what: str = "",
+        self,
+        model: type[M],
+        data: Any,
+        base: Path_,
+        *,
+        what: str = "",
         fields_at: Callable[[Path_], list[str] | None] | None = None,
         skip: Callable[[Path_], bool] = lambda _p: False,
     ) -> M | None:
         try:
             return validate_strict(model, data)
         except ValidationError as exc:
-            report_validation(exc, data, base, self.src, self.diag, what=what, skip=skip,
-                              fields_at=fields_at or _top_level_fields(model))
+            report_validation(
+                exc,
+                data,
+                base,
+                self.src,
+                self.diag,
+                what=what,
+                skip=skip,
+                fields_at=fields_at or _top_level_fields(model),
+            )
             return None
 
     def compile_tree(self, value: Any, path: Path_, templates: list[tuple[Path_, expr.Template]]) -> Any:
@@ -121,7 +134,9 @@ class _Checker:
                 try:
                     value = value[part]
                 except (KeyError, IndexError, TypeError):
-                    raise expr.ExprError(f"${{{ref.text}}}: vars.{name} has no element {part!r}", ref.offset) from None
+                    raise expr.ExprError(
+                        f"${{{ref.text}}}: vars.{name} has no element {part!r}", ref.offset
+                    ) from None
             return type_of_value(value)
         if scope is None:
             raise expr.ExprError(
@@ -172,12 +187,15 @@ class _Checker:
                     if expected is None:
                         continue
                     if t.whole is not None and not fits(kind, expected.kinds()):
-                        raise expr.ExprError(f"gives {kind}, but {path[-1]!r} expects {expected.describe()}", 0)
+                        raise expr.ExprError(
+                            f"gives {kind}, but {path[-1]!r} expects {expected.describe()}", 0
+                        )
                     if t.whole is None and not fits("string", expected.kinds()):
                         offset = 0
                         raise expr.ExprError(
                             f"text around ${{...}} gives a string, but {path[-1]!r} expects "
-                            f"{expected.describe()}; write the value as one ${{...}}", 0
+                            f"{expected.describe()}; write the value as one ${{...}}",
+                            0,
                         )
             except expr.ExprError as exc:
                 self.err(path, exc.message, offset=offset + exc.offset)
@@ -215,7 +233,10 @@ class _Checker:
         def walk(v: Any, p: Path_) -> None:
             if isinstance(v, str) and "${" in v.replace("$${", ""):
                 name = "vars" + "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in p[1:])
-                self.err(p, f"{name}: a variable is a plain value and cannot hold ${{...}} (write $${{ for a literal '${{')")
+                self.err(
+                    p,
+                    f"{name}: a variable is a plain value and cannot hold ${{...}} (write $${{ for a literal '${{')",
+                )
             elif isinstance(v, dict):
                 for k, x in v.items():
                     walk(x, (*p, k))
@@ -229,7 +250,9 @@ class _Checker:
         out: dict[Mode, CompiledDevice] = {}
         base: Path_ = ("devices", name)
         if spec.use is None and spec.fake is None:
-            self.err(base, f"device {name!r} needs 'use' (its type), or 'fake' for a dry-run-only device", key=True)
+            self.err(
+                base, f"device {name!r} needs 'use' (its type), or 'fake' for a dry-run-only device", key=True
+            )
             return out
         variants: list[tuple[Mode, str, dict[str, Any], Path_]] = []
         if spec.use is not None:
@@ -240,7 +263,10 @@ class _Checker:
             kind = self.reg.devices.get(use)
             if kind is None:
                 known = sorted(self.reg.devices)
-                self.err((*path, "use"), f"unknown device type {use!r}{_suggest(use, known)}; known: {', '.join(known)}")
+                self.err(
+                    (*path, "use"),
+                    f"unknown device type {use!r}{_suggest(use, known)}; known: {', '.join(known)}",
+                )
                 continue
             wpath = (*path, "with")
             resolved, bad = self.resolve_vars(params, wpath)
@@ -249,7 +275,10 @@ class _Checker:
                 if isinstance(target, str) and (*wpath, fname) not in bad:
                     self.check_device_ref(target, ref.kind, (*wpath, fname), specs, mode, f"device {name!r}")
             model = self.validate(
-                kind.params, resolved, wpath, what=f"device {name!r} ({use})",
+                kind.params,
+                resolved,
+                wpath,
+                what=f"device {name!r} ({use})",
                 skip=_skip_within(wpath, bad),
             )
             if model is None:
@@ -304,7 +333,11 @@ class _Checker:
 
     # ---------------------------------------------------------------- steps
     def steps(
-        self, items: list[Item], path: Path_, scope: dict[str, SchemaNode], specs: dict[str, DeviceSpec],
+        self,
+        items: list[Item],
+        path: Path_,
+        scope: dict[str, SchemaNode],
+        specs: dict[str, DeviceSpec],
     ) -> tuple[CompiledStep | CompiledRepeat, ...]:
         out: list[CompiledStep | CompiledRepeat] = []
         for i, item in enumerate(items):
@@ -323,17 +356,30 @@ class _Checker:
                 scope.update(inner)
                 if item.id is not None:
                     scope[item.id] = REPEAT_OUTPUTS
-                out.append(CompiledRepeat(item.id, item.repeat.max, until or False, body, when,
-                                          item.repeat.fail_if_not_converged, p))
+                out.append(
+                    CompiledRepeat(
+                        item.id,
+                        item.repeat.max,
+                        until or False,
+                        body,
+                        when,
+                        item.repeat.fail_if_not_converged,
+                        p,
+                    )
+                )
                 continue
             compiled = self.step(item, p, scope, specs)
             if compiled is not None:
                 out.append(compiled)
             kind = self.reg.steps.get(item.use)
-            scope[item.id] = SchemaNode(kind.outputs.model_json_schema(mode="serialization")) if kind else UNKNOWN
+            scope[item.id] = (
+                SchemaNode(kind.outputs.model_json_schema(mode="serialization")) if kind else UNKNOWN
+            )
         return tuple(out)
 
-    def step(self, item: Step, p: Path_, scope: dict[str, SchemaNode], specs: dict[str, DeviceSpec]) -> CompiledStep | None:
+    def step(
+        self, item: Step, p: Path_, scope: dict[str, SchemaNode], specs: dict[str, DeviceSpec]
+    ) -> CompiledStep | None:
         when = self.condition(item.when, (*p, "when"), scope, item.id)
         kind = self.reg.steps.get(item.use)
         templates: list[tuple[Path_, expr.Template]] = []
@@ -341,21 +387,27 @@ class _Checker:
         tree = self.compile_tree(item.with_, base, templates)
         if kind is None:
             known = sorted(self.reg.steps)
-            self.err((*p, "use"), f"unknown step type {item.use!r}{_suggest(item.use, known)}; known: {', '.join(known)}")
+            self.err(
+                (*p, "use"),
+                f"unknown step type {item.use!r}{_suggest(item.use, known)}; known: {', '.join(known)}",
+            )
             self.check_templates(templates, scope, item.id)
             return None
         params_schema = SchemaNode(kind.params.model_json_schema())
 
         def expected_at(path: Path_) -> SchemaNode | None:
             node: SchemaNode | None = params_schema
-            for part in path[len(base):]:
+            for part in path[len(base) :]:
                 node = node.child(part) if node is not None else None
             return node
 
         self.check_templates(templates, scope, item.id, expected_at)
         dynamic = {tp for tp, _ in templates} | {b for b in self.broken if b[: len(base)] == base}
         model = self.validate(
-            kind.params, item.with_, base, what=f"step {item.id!r} ({item.use})",
+            kind.params,
+            item.with_,
+            base,
+            what=f"step {item.id!r} ({item.use})",
             skip=_skip_within(base, dynamic),
         )
         for fname, ref in device_refs(kind.params):
@@ -383,7 +435,11 @@ class _Checker:
                 else:
                     self.all_ids[ident] = p
                     self.ids[ident] = (
-                        "repeat" if isinstance(item, RepeatItem) else item.use if isinstance(item, Step) else "?"
+                        "repeat"
+                        if isinstance(item, RepeatItem)
+                        else item.use
+                        if isinstance(item, Step)
+                        else "?"
                     )
             if isinstance(item, RepeatItem):
                 self.collect_ids(list(item.repeat.steps), (*p, "repeat", "steps"))
@@ -442,6 +498,9 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
     if recipe.calibration is not None:
         calibration = (recipe_dir / recipe.calibration).resolve()
         if not calibration.is_file():
-            c.err(("calibration",), f"calibration file {recipe.calibration!r} not found (looked at {calibration})")
+            c.err(
+                ("calibration",),
+                f"calibration file {recipe.calibration!r} not found (looked at {calibration})",
+            )
     c.diag.raise_if_any()
     return Compiled(recipe, src, steps, devices, outputs, calibration, c.ids)

@@ -25,31 +25,68 @@ def _parser() -> argparse.ArgumentParser:
         prog="microalign",
         description="Vision-guided microassembly: run, check and replay YAML recipes.",
     )
-    p.add_argument("-p", "--plugin", action="append", default=[], metavar="MODULE",
-                   help="load a plugin module by name (repeatable)")
+    p.add_argument(
+        "-p",
+        "--plugin",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="load a plugin module by name (repeatable)",
+    )
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     r = sub.add_parser("run", help="run a recipe", description="Run a recipe and record it.")
     r.add_argument("recipe", type=Path, help="the recipe file (YAML)")
-    r.add_argument("--dry-run", action="store_true",
-                   help="use each device's fake (the simulated bench): no hardware moves")
-    r.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="sets",
-                   help="override a recipe field, e.g. vars.seed=3 (value parsed as YAML; repeatable)")
-    r.add_argument("--json", action="store_true",
-                   help="print one JSON object (run_dir, status, outputs, steps, truth) and nothing else")
-    r.add_argument("--logs", type=Path, default=None, metavar="DIR",
-                   help="where run records go (default: $MICROALIGN_LOGS or ./logs)")
+    r.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="use each device's fake (the simulated bench): no hardware moves",
+    )
+    r.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        dest="sets",
+        help="override a recipe field, e.g. vars.seed=3 (value parsed as YAML; repeatable)",
+    )
+    r.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object (run_dir, status, outputs, steps, truth) and nothing else",
+    )
+    r.add_argument(
+        "--logs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="where run records go (default: $MICROALIGN_LOGS or ./logs)",
+    )
     r.add_argument("--viewer", action="store_true", help="also stream to a live Rerun viewer it spawns")
-    r.add_argument("--connect", metavar="URL", default=None,
-                   help="also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
-    r.add_argument("--image-codec", choices=("lossless", "jpeg"), default="lossless",
-                   help="how images are stored in run.rrd (default lossless)")
+    r.add_argument(
+        "--connect",
+        metavar="URL",
+        default=None,
+        help="also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
+    r.add_argument(
+        "--image-codec",
+        choices=("lossless", "jpeg"),
+        default="lossless",
+        help="how images are stored in run.rrd (default lossless)",
+    )
     r.add_argument("--no-rrd", action="store_true", help="do not write run.rrd (events and summary only)")
 
     v = sub.add_parser("validate", help="check recipes without opening any device")
     v.add_argument("recipes", type=Path, nargs="+", help="recipe files")
-    v.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="sets",
-                   help="check with these overrides applied")
+    v.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        dest="sets",
+        help="check with these overrides applied",
+    )
 
     pl = sub.add_parser("plugins", help="list step and device types with their parameters")
     pl.add_argument("--json", action="store_true", help="machine-readable output")
@@ -102,8 +139,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         console = Console()
         plugins.pm.register(console, name="microalign.console")
     recording = RecordingOptions(not args.no_rrd, args.viewer, args.connect, args.image_codec)
-    runner = Runner(compiled, Observers(plugins.pm), dry_run=args.dry_run, logs_dir=logs,
-                    recording=recording, recipe_dir=args.recipe.resolve().parent)
+    runner = Runner(
+        compiled,
+        Observers(plugins.pm),
+        dry_run=args.dry_run,
+        logs_dir=logs,
+        recording=recording,
+        recipe_dir=args.recipe.resolve().parent,
+    )
     result = runner.run()
     s = result.summary
     if args.json:
@@ -155,8 +198,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"run": cmd_run, "validate": cmd_validate, "plugins": cmd_plugins,
-            "schema": cmd_schema, "replay": cmd_replay}
+COMMANDS = {
+    "run": cmd_run,
+    "validate": cmd_validate,
+    "plugins": cmd_plugins,
+    "schema": cmd_schema,
+    "replay": cmd_replay,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -180,8 +228,11 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_FAILED
         if os.environ.get("MICROALIGN_DEBUG"):
             raise
-        print(f"internal error: {type(exc).__name__}: {exc} (set MICROALIGN_DEBUG=1 for the traceback; "
-              "please report it)", file=sys.stderr)
+        print(
+            f"internal error: {type(exc).__name__}: {exc} (set MICROALIGN_DEBUG=1 for the traceback; "
+            "please report it)",
+            file=sys.stderr,
+        )
         return EXIT_FAILED
 
 

@@ -154,7 +154,9 @@ class _Parser:
 
     def expect(self, text: str) -> _Tok:
         if not self.at(text):
-            raise ExprError(f"expected {text!r}, found {self.tok.text or 'end of expression'!r}", self.tok.offset)
+            raise ExprError(
+                f"expected {text!r}, found {self.tok.text or 'end of expression'!r}", self.tok.offset
+            )
         return self.take()
 
     def parse(self) -> Node:
@@ -365,8 +367,16 @@ def _is_num(v: Any) -> bool:
 
 
 def _kind(v: Any) -> str:
-    return {bool: "boolean", int: "number", float: "number", str: "string", list: "array",
-            tuple: "array", dict: "object", type(None): "null"}.get(type(v), type(v).__name__)
+    return {
+        bool: "boolean",
+        int: "number",
+        float: "number",
+        str: "string",
+        list: "array",
+        tuple: "array",
+        dict: "object",
+        type(None): "null",
+    }.get(type(v), type(v).__name__)
 
 
 def evaluate(node: Node, lookup: Callable[[Ref], Any]) -> Any:

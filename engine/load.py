@@ -80,7 +80,9 @@ def apply_override(src: Located, text: str) -> None:
             if not last and not isinstance(cur.get(key), (dict, list)):
                 cur[key] = {}
         else:
-            raise RecipeError(where, 1, 1, f"{'.'.join(parts[:depth])} is a {type(cur).__name__}, not a mapping")
+            raise RecipeError(
+                where, 1, 1, f"{'.'.join(parts[:depth])} is a {type(cur).__name__}, not a mapping"
+            )
         if last:
             cur[key] = value
             src.overrides[path] = text

@@ -76,7 +76,9 @@ def _is_name_error(err: Any) -> bool:
 
 def _message(err: Any) -> str:
     if _is_name_error(err):
-        return f"{err.get('input')!r} is not a valid name: use letters, digits and _, not starting with a digit"
+        return (
+            f"{err.get('input')!r} is not a valid name: use letters, digits and _, not starting with a digit"
+        )
     msg = str(err["msg"])
     for pattern, repl in _WORDS:
         msg = pattern.sub(repl, msg)

@@ -58,13 +58,23 @@ def describe_plugins(registry: Registry) -> dict[str, Any]:
     """Every step and device type with its parameters (and a step's outputs)."""
     return {
         "steps": [
-            {"name": s.name, "plugin": s.plugin, "description": s.description,
-             "params": _fields(s.params), "outputs": _fields(s.outputs)}
+            {
+                "name": s.name,
+                "plugin": s.plugin,
+                "description": s.description,
+                "params": _fields(s.params),
+                "outputs": _fields(s.outputs),
+            }
             for s in sorted(registry.steps.values(), key=lambda s: s.name)
         ],
         "devices": [
-            {"name": d.name, "plugin": d.plugin, "description": d.description,
-             "simulated": d.simulated, "params": _fields(d.params)}
+            {
+                "name": d.name,
+                "plugin": d.plugin,
+                "description": d.description,
+                "simulated": d.simulated,
+                "params": _fields(d.params),
+            }
             for d in sorted(registry.devices.values(), key=lambda d: d.name)
         ],
     }
@@ -104,8 +114,10 @@ def recipe_schema(registry: Registry) -> dict[str, Any]:
 
     def rules(kinds: list[Any]) -> list[dict[str, Any]]:
         return [
-            {"if": {"properties": {"use": {"const": k.name}}, "required": ["use"]},
-             "then": {"properties": {"with": refs[(k.params, "validation")]}}}
+            {
+                "if": {"properties": {"use": {"const": k.name}}, "required": ["use"]},
+                "then": {"properties": {"with": refs[(k.params, "validation")]}},
+            }
             for k in kinds
         ]
 
@@ -114,6 +126,10 @@ def recipe_schema(registry: Registry) -> dict[str, Any]:
     for name in ("DeviceSpec", "DeviceFake"):
         defs[name]["allOf"] = rules(devices)
     root = dict(refs[(Recipe, "validation")])
-    out = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "microalign recipe",
-           **defs[root["$ref"].rsplit("/", 1)[-1]], "$defs": defs}
+    out = {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "microalign recipe",
+        **defs[root["$ref"].rsplit("/", 1)[-1]],
+        "$defs": defs,
+    }
     return out

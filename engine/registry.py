@@ -100,9 +100,7 @@ def step(
     return wrap
 
 
-def device(
-    name: str, *, params: type[BaseModel], simulated: bool = False
-) -> Callable[[type[T]], type[T]]:
+def device(name: str, *, params: type[BaseModel], simulated: bool = False) -> Callable[[type[T]], type[T]]:
     """Declare a device class; it stays a class (``cls(params, ctx)``) and gains ``device_type``.
     ``simulated=True`` marks a device that dry runs may use as it is."""
 

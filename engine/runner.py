@@ -92,8 +92,9 @@ class Runner:
         self.info = RunInfo(run_id, name, run_dir, self.dry_run, self.clock.wall(), self.recording, cameras)
         src = self.c.source
         self.record.write_recipe(src.data, None if src.overrides else _read_text(src.file))
-        self.record.event("run_created", run_id=run_id, recipe=name, dry_run=self.dry_run,
-                          file=self.c.source.file)
+        self.record.event(
+            "run_created", run_id=run_id, recipe=name, dry_run=self.dry_run, file=self.c.source.file
+        )
         t0 = time.perf_counter()
         status: RunStatus = "failed"
         truth_initial: dict[str, Any] = {}
@@ -129,7 +130,8 @@ class Runner:
         missing = [n for n, s in self.c.recipe.devices.items() if n not in specs and (self.dry_run or s.use)]
         if missing and self.dry_run:
             raise MicroalignError(
-                "cannot dry-run: device(s) " + ", ".join(repr(m) for m in missing)
+                "cannot dry-run: device(s) "
+                + ", ".join(repr(m) for m in missing)
                 + " have no 'fake:' and are not simulated"
             )
         for name in _device_order(specs):
@@ -215,9 +217,19 @@ class Runner:
             return
         params = step.static_params if step.static_params is not None else self.params(step)
         deadline = self.clock.monotonic() + step.timeout_s if step.timeout_s else None
-        ctx = StepContext(info, self.devices, self.clock, StepLogger(lambda v: self.logged(info, v)),
-                          self.recipe_dir, self.c.calibration, deadline, lambda: self.aborted)
-        self.record.event("step_started", step=step.id, use=step.kind.name, seq=info.seq, iteration=list(iteration))
+        ctx = StepContext(
+            info,
+            self.devices,
+            self.clock,
+            StepLogger(lambda v: self.logged(info, v)),
+            self.recipe_dir,
+            self.c.calibration,
+            deadline,
+            lambda: self.aborted,
+        )
+        self.record.event(
+            "step_started", step=step.id, use=step.kind.name, seq=info.seq, iteration=list(iteration)
+        )
         self.obs.step_started(self.info, info)
         t0 = time.perf_counter()
         try:
@@ -238,8 +250,9 @@ class Runner:
         outputs = result.model_dump()
         self.outputs[step.id] = outputs
         self.step_status[step.id] = "ok"
-        self.record.event("step_finished", step=step.id, seq=info.seq, status="ok",
-                          duration_s=duration, outputs=outputs)
+        self.record.event(
+            "step_finished", step=step.id, seq=info.seq, status="ok", duration_s=duration, outputs=outputs
+        )
         self.obs.step_finished(self.info, info, StepResult("ok", duration, outputs))
 
     def step_failed(self, step: CompiledStep, info: StepInfo, exc: BaseException, duration: float) -> None:
@@ -251,13 +264,22 @@ class Runner:
         elif isinstance(exc, (DeviceError, MeasurementError, RecipeError, MicroalignError)):
             message = f"step {step.id!r} ({step.kind.name}): {exc}"
         else:
-            message = (f"step {step.id!r} ({step.kind.name}): internal error in plugin "
-                       f"{step.kind.plugin!r}: {type(exc).__name__}: {exc}")
+            message = (
+                f"step {step.id!r} ({step.kind.name}): internal error in plugin "
+                f"{step.kind.plugin!r}: {type(exc).__name__}: {exc}"
+            )
         tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
         self.step_status[step.id] = status
         self.error = {"kind": type(exc).__name__, "message": message, "step": step.id}
-        self.record.event("step_finished", step=step.id, seq=info.seq, status=status,
-                          duration_s=round(duration, 6), error=message, traceback=tb)
+        self.record.event(
+            "step_finished",
+            step=step.id,
+            seq=info.seq,
+            status=status,
+            duration_s=round(duration, 6),
+            error=message,
+            traceback=tb,
+        )
         self.obs.step_finished(self.info, info, StepResult(status, duration, {}, message))  # type: ignore[arg-type]
         if isinstance(exc, (KeyboardInterrupt, RunAborted)):
             return
@@ -300,19 +322,29 @@ class Runner:
             return validate_strict(step.kind.params, resolved)
         except ValidationError as exc:
             diag = Diagnostics()
-            report_validation(exc, resolved, base, self.c.source, diag,
-                              what=f"step {step.id!r} ({step.kind.name}), references resolved")
+            report_validation(
+                exc,
+                resolved,
+                base,
+                self.c.source,
+                diag,
+                what=f"step {step.id!r} ({step.kind.name}), references resolved",
+            )
             raise RecipeError.many(diag.problems) from None
 
     # ------------------------------------------------------------------ the end
-    def finish(self, status: RunStatus, truth_initial: dict[str, Any], duration: float, started: bool) -> dict[str, Any]:
+    def finish(
+        self, status: RunStatus, truth_initial: dict[str, Any], duration: float, started: bool
+    ) -> dict[str, Any]:
         problems = self.stop_devices()
         if problems:
             self.record.event("warning", message="stopping devices: " + "; ".join(problems))
         outputs: dict[str, Any] = {}
         for name, value in self.c.outputs.items():
             try:
-                outputs[name] = self.evaluate(value, ("outputs", name)) if isinstance(value, expr.Template) else value
+                outputs[name] = (
+                    self.evaluate(value, ("outputs", name)) if isinstance(value, expr.Template) else value
+                )
             except RecipeError as exc:
                 outputs[name] = None
                 if status == "succeeded":

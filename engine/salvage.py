@@ -41,7 +41,7 @@ def salvage(data: dict[str, Any]) -> tuple[Recipe, set[str]]:
     raw_vars = data.get("vars")
     raw_devices = data.get("devices")
     devices: dict[str, DeviceSpec] = {}
-    for name, raw in (raw_devices.items() if isinstance(raw_devices, dict) else []):
+    for name, raw in raw_devices.items() if isinstance(raw_devices, dict) else []:
         try:
             devices[name] = validate_strict(DeviceSpec, raw)
         except ValidationError:
@@ -59,6 +59,7 @@ def salvage(data: dict[str, Any]) -> tuple[Recipe, set[str]]:
         outputs=raw_outputs if isinstance(raw_outputs, dict) else {},
     )
     return recipe, broken_devices
+
 
 def salvage_items(raw: Any) -> list[Item]:
     """Step-list items: validated where their shape is right, loops rebuilt around their
@@ -80,7 +81,9 @@ def salvage_items(raw: Any) -> list[Item]:
                 steps=salvage_items(loop["steps"]),  # type: ignore[arg-type]
                 fail_if_not_converged=False,
             )
-            items.append(RepeatItem.model_construct(id=ident, repeat=body, when=entry.get("when"), description=""))
+            items.append(
+                RepeatItem.model_construct(id=ident, repeat=body, when=entry.get("when"), description="")
+            )
         else:
             items.append(Placeholder(ident))
     return items

@@ -280,20 +280,26 @@ def _yaml_problem(file: str, exc: yaml.YAMLError, text: str) -> RecipeError:
     ):
         found = f" at line {problem_mark.line + 1}, column {problem_mark.column + 1}"
         return RecipeError(
-            file, context_mark.line + 1, context_mark.column + 1,
+            file,
+            context_mark.line + 1,
+            context_mark.column + 1,
             f"invalid YAML: {_UNCLOSED[context]} ({problem}{found})",
         )
     if problem == "mapping values are not allowed here" and 0 <= line - 1 < len(lines):
         indent = len(lines[line - 1]) - len(lines[line - 1].lstrip())
         return RecipeError(
-            file, line, indent + 1,
+            file,
+            line,
+            indent + 1,
             "invalid YAML: a key where none can start: is this line indented too deep, or does a "
             "value holding ': ' need quotes?",
         )
     if problem.startswith("expected <block end>") and 0 <= line - 1 < len(lines):
         indent = len(lines[line - 1]) - len(lines[line - 1].lstrip())
         return RecipeError(
-            file, line, indent + 1,
+            file,
+            line,
+            indent + 1,
             "invalid YAML: this line does not line up with the ones before it (check its indentation)",
         )
     if "found character '\\t'" in problem:

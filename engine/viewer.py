@@ -201,9 +201,7 @@ class WebServer:
         self._proc = proc
         self._log = log
         self._http = files
-        self._thread = threading.Thread(
-            target=files.serve_forever, name="microalign-rrd-http", daemon=True
-        )
+        self._thread = threading.Thread(target=files.serve_forever, name="microalign-rrd-http", daemon=True)
         self._thread.start()
         self.web_port = web_port
         """Port of the viewer's page on 127.0.0.1."""

@@ -158,8 +158,9 @@ def _open(run: RunInfo) -> _Recording:
     import rerun as rr
 
     run.run_dir.mkdir(parents=True, exist_ok=True)
-    state = _Recording(rr, rr.RecordingStream("microalign", recording_id=run.run_id),
-                       run.recording.image_codec)
+    state = _Recording(
+        rr, rr.RecordingStream("microalign", recording_id=run.run_id), run.recording.image_codec
+    )
     try:
         rec = state.at(0)
         rec.set_log_time_enabled(False)
@@ -240,17 +241,14 @@ class _Blueprint:
         import rerun.blueprint as rrb
         from rerun import new_entity_path
 
-        cams = [rrb.Spatial2DView(origin=new_entity_path(["cams", c]), name=c)
-                for c in run.cameras]
+        cams = [rrb.Spatial2DView(origin=new_entity_path(["cams", c]), name=c) for c in run.cameras]
         if not cams:  # camera names unknown: one view of all of /cams
             cams = [rrb.Spatial2DView(origin="/cams", name="cameras")]
         angles = rrb.TimeSeriesView(origin="/angles", name="angles (deg)")
         plots = rrb.Vertical(angles, rrb.TimeSeriesView(origin="/scalars", name="scalars"))
         world = rrb.Spatial3DView(origin="/world", name="manipulator frame")
-        below = rrb.Horizontal(world, plots, rrb.TextLogView(origin="/log"),
-                               column_shares=[2, 2, 3])
-        self.blueprint = rrb.Blueprint(rrb.Vertical(rrb.Horizontal(*cams), below,
-                                                    row_shares=[3, 2]))
+        below = rrb.Horizontal(world, plots, rrb.TextLogView(origin="/log"), column_shares=[2, 2, 3])
+        self.blueprint = rrb.Blueprint(rrb.Vertical(rrb.Horizontal(*cams), below, row_shares=[3, 2]))
         self.stream: rr.RecordingStream | None = None
 
     def to_blueprint(self) -> _Blueprint:  # what rerun asks of a BlueprintLike
@@ -292,15 +290,17 @@ def _draw(state: _Recording, step: StepInfo, value: v.LoggedValue) -> None:
             rec.log(overlay, points, strict=True)
         case v.Circle2D():
             r = _positive(value.radius_px)
-            circle = rr.Ellipses2D(centers=[_finite(value.center_uv)], half_sizes=[(r, r)],
-                                   labels=[value.label])
+            circle = rr.Ellipses2D(
+                centers=[_finite(value.center_uv)], half_sizes=[(r, r)], labels=[value.label]
+            )
             rec.log(overlay, circle, strict=True)
         case v.Ellipse2D() | v.Line2D():
             strip = _ellipse(value) if isinstance(value, v.Ellipse2D) else _uv(value.points_uv, 2)
             rec.log(overlay, rr.LineStrips2D([strip], labels=[value.label]), strict=True)
         case v.Vector3D():
-            arrows = rr.Arrows3D(vectors=[_finite(value.vector)], origins=[_finite(value.origin)],
-                                 labels=[value.name])
+            arrows = rr.Arrows3D(
+                vectors=[_finite(value.vector)], origins=[_finite(value.origin)], labels=[value.name]
+            )
             rec.log(["world", value.name], arrows, strict=True)
         case v.CameraFrame():
             rec.log(["world", "cams", value.camera], *_camera_frame(rr, value), strict=True)
@@ -352,8 +352,12 @@ def _camera_frame(rr: ModuleType, value: v.CameraFrame) -> list[Any]:
     fov_um = max(width * kx, height * ky)
     return [
         rr.Transform3D(translation=-FRUSTUM_SIZE * rot[:, 2] / norm, mat3x3=rot),
-        rr.Pinhole(resolution=[width, height], focal_length=[fov_um / kx, fov_um / ky],
-                   image_plane_distance=FRUSTUM_SIZE, camera_xyz=rr.ViewCoordinates.RDF),
+        rr.Pinhole(
+            resolution=[width, height],
+            focal_length=[fov_um / kx, fov_um / ky],
+            image_plane_distance=FRUSTUM_SIZE,
+            camera_xyz=rr.ViewCoordinates.RDF,
+        ),
     ]
 
 

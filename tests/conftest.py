@@ -36,8 +36,13 @@ def rerun_home(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A HOME where ``rerun analytics disable`` ran once: no first-run notice, the user's own
     configuration untouched."""
     home = tmp_path_factory.mktemp("rerun-home")
-    subprocess.run([str(rerun_executable()), "analytics", "disable"], env={"HOME": str(home)},
-                   capture_output=True, check=True, timeout=60)
+    subprocess.run(
+        [str(rerun_executable()), "analytics", "disable"],
+        env={"HOME": str(home)},
+        capture_output=True,
+        check=True,
+        timeout=60,
+    )
     return home
 
 

@@ -30,8 +30,9 @@ def rrd_cli(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]
     """Run Rerun's own ``rerun rrd ARGS`` (verify, print, stats, ...)."""
     from microalign.engine.viewer import rerun_executable
 
-    return subprocess.run([str(rerun_executable()), "rrd", *args], env=env,
-                          capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        [str(rerun_executable()), "rrd", *args], env=env, capture_output=True, text=True, timeout=60
+    )
 
 
 def assert_verifies(env: dict[str, str], rrd: Path) -> None:
@@ -53,6 +54,10 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 120, **env: st
     """Run ``microalign ARGS`` in a fresh process (the real entry point)."""
     proc = subprocess.run(
         [sys.executable, "-m", "microalign.engine.cli", *args],
-        capture_output=True, text=True, cwd=cwd or ROOT, timeout=timeout, env=cli_env(**env),
+        capture_output=True,
+        text=True,
+        cwd=cwd or ROOT,
+        timeout=timeout,
+        env=cli_env(**env),
     )
     return Cli(proc.returncode, proc.stdout, proc.stderr)

@@ -36,7 +36,9 @@ def modules_after(args: list[str]) -> set[str]:
         f"try:\n    main({args!r})\nexcept SystemExit:\n    pass\n"
         "print(json.dumps(sorted(sys.modules)), file=sys.stderr)"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=cli_env(), cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=cli_env(), cwd=ROOT
+    )
     return set(json.loads(proc.stderr.strip().splitlines()[-1]))
 
 
@@ -53,7 +55,17 @@ def test_validate_opens_no_device_and_imports_no_cv2_or_rerun(recipe) -> None:
 
 
 def test_run_json_prints_exactly_one_object(recipe, tmp_path) -> None:
-    res = run_cli("run", str(recipe), "--dry-run", "--json", "--no-rrd", "--set", "vars.a=4", "--logs", str(tmp_path / "logs"))
+    res = run_cli(
+        "run",
+        str(recipe),
+        "--dry-run",
+        "--json",
+        "--no-rrd",
+        "--set",
+        "vars.a=4",
+        "--logs",
+        str(tmp_path / "logs"),
+    )
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)  # the whole of stdout is one JSON object
     assert set(out) == {"run_dir", "status", "outputs", "steps", "error"}
@@ -89,7 +101,9 @@ def test_exit_codes_and_no_tracebacks(recipe, tmp_path) -> None:
     assert (missing.returncode, missing.stderr.strip()) == (2, f"{tmp_path / 'nope.yaml'}:1:1: no such file")
     bad_plugin = run_cli("-p", "misspelled_plugin", "validate", str(recipe))
     assert bad_plugin.returncode == 1
-    assert bad_plugin.stderr.startswith("error: plugin 'misspelled_plugin': unknown hook 'microalign_register_step'")
+    assert bad_plugin.stderr.startswith(
+        "error: plugin 'misspelled_plugin': unknown hook 'microalign_register_step'"
+    )
     not_there = run_cli("-p", "no_such_module", "plugins")
     assert not_there.stderr.startswith("error: cannot import plugin module 'no_such_module'")
     for res in (missing, bad_plugin, not_there):

@@ -22,10 +22,21 @@ def ev(src: str):
 @pytest.mark.parametrize(
     ("src", "value"),
     [
-        ("1 + 2 * 3", 7), ("(1 + 2) * 3", 9), ("-vars.a + 1", -2), ("vars.a / 2", 1.5), ("7 % 4", 3.0),
-        ("vars.b * 2 >= 5", True), ("vars.a < 3 or fit.ok", True), ("not fit.ok and vars.a == 3", False),
-        ("fit.v[2] - 0.4", 0.5), ("s.name + 'R'", "LR"), ("s.name == \"L\"", True), ("1e-3 * 1000", 1.0),
-        ("true and not false", True), ("null == null", True), ("2 - -2", 4),
+        ("1 + 2 * 3", 7),
+        ("(1 + 2) * 3", 9),
+        ("-vars.a + 1", -2),
+        ("vars.a / 2", 1.5),
+        ("7 % 4", 3.0),
+        ("vars.b * 2 >= 5", True),
+        ("vars.a < 3 or fit.ok", True),
+        ("not fit.ok and vars.a == 3", False),
+        ("fit.v[2] - 0.4", 0.5),
+        ("s.name + 'R'", "LR"),
+        ('s.name == "L"', True),
+        ("1e-3 * 1000", 1.0),
+        ("true and not false", True),
+        ("null == null", True),
+        ("2 - -2", 4),
     ],
 )
 def test_evaluation(src: str, value: object) -> None:
@@ -43,7 +54,11 @@ def test_evaluation(src: str, value: object) -> None:
         ("vars.", "expected a name after '.', found 'end'", 5),
         ("a.b[x]", "an index must be an integer literal", 4),
         ("1 < 2 < 3", "chained comparisons are not supported; use 'and'", 6),
-        ("vars.a @ 2", "unexpected character '@' (calls and attribute access are not part of the language)", 7),
+        (
+            "vars.a @ 2",
+            "unexpected character '@' (calls and attribute access are not part of the language)",
+            7,
+        ),
         ("(1 + 2", "expected ')', found 'end of expression'", 6),
         ("vars.a 3", "unexpected '3' after the expression", 7),
     ],
@@ -80,8 +95,14 @@ TYPES = {("vars", "a"): "integer", ("vars", "b"): "number", ("fit", "ok"): "bool
 
 @pytest.mark.parametrize(
     ("src", "kind"),
-    [("vars.a + 1", "integer"), ("vars.a / 2", "number"), ("vars.a * vars.b", "number"),
-     ("vars.a > 1 and fit.ok", "boolean"), ("s.name + 'x'", "string"), ("-vars.b", "number")],
+    [
+        ("vars.a + 1", "integer"),
+        ("vars.a / 2", "number"),
+        ("vars.a * vars.b", "number"),
+        ("vars.a > 1 and fit.ok", "boolean"),
+        ("s.name + 'x'", "string"),
+        ("-vars.b", "number"),
+    ],
 )
 def test_static_types(src: str, kind: str) -> None:
     assert infer(parse(src), lambda r: TYPES[r.path]) == kind

@@ -32,7 +32,9 @@ def test_entry_point_plugins_load_unless_autoload_is_off(entry_point_dir) -> Non
     path = os.pathsep.join([str(entry_point_dir), str(TESTS / "plugins")])
     on = run_cli("plugins", "--json", MICROALIGN_PLUGINS="", PYTHONPATH=path)
     assert "toy.add" in step_names(on)
-    off = run_cli("plugins", "--json", MICROALIGN_PLUGINS="", PYTHONPATH=path, MICROALIGN_DISABLE_PLUGIN_AUTOLOAD="1")
+    off = run_cli(
+        "plugins", "--json", MICROALIGN_PLUGINS="", PYTHONPATH=path, MICROALIGN_DISABLE_PLUGIN_AUTOLOAD="1"
+    )
     assert "toy.add" not in step_names(off) and "message" in step_names(off)
 
 
@@ -44,7 +46,9 @@ def test_builtins_are_ordinary_plugins() -> None:
 
 
 def test_misspelled_hooks_are_refused() -> None:
-    with pytest.raises(PluginError, match=r"plugin 'misspelled_plugin': unknown hook 'microalign_register_step'"):
+    with pytest.raises(
+        PluginError, match=r"plugin 'misspelled_plugin': unknown hook 'microalign_register_step'"
+    ):
         load_plugins(["misspelled_plugin"])
 
 
@@ -53,9 +57,13 @@ def test_duplicate_and_malformed_registrations() -> None:
 
     reg = Registry()
     reg.register_step(add, "first")
-    with pytest.raises(PluginError, match=r"step type 'toy.add' is registered twice: by 'toy_plugin' and 'toy_plugin'"):
+    with pytest.raises(
+        PluginError, match=r"step type 'toy.add' is registered twice: by 'toy_plugin' and 'toy_plugin'"
+    ):
         reg.register_step(add, "second")
-    with pytest.raises(PluginError, match=r"plugin 'bad' registered <function .*> as a step: expected a StepType"):
+    with pytest.raises(
+        PluginError, match=r"plugin 'bad' registered <function .*> as a step: expected a StepType"
+    ):
         reg.register_step(lambda ctx, p: None, "bad")  # type: ignore[arg-type]
     with pytest.raises(PluginError, match=r"plugin 'bad' registered <class 'int'> as a device"):
         reg.register_device(int, "bad")

@@ -23,10 +23,21 @@ def test_readme_starts_with_the_two_commands() -> None:
 def test_plugin_example_runs(tmp_path) -> None:
     (tmp_path / "my_plugin.py").write_text(block("python"))
     recipe = tmp_path / "r.yaml"
-    recipe.write_text("name: doubled\nsteps:\n  - {id: d, use: double, with: {factor: 3}}\noutputs: {v: '${d.value}'}\n")
+    recipe.write_text(
+        "name: doubled\nsteps:\n  - {id: d, use: double, with: {factor: 3}}\noutputs: {v: '${d.value}'}\n"
+    )
     path = os.pathsep.join([str(tmp_path), str(ROOT / "tests" / "plugins")])
-    res = run_cli("-p", "my_plugin", "run", str(recipe), "--json", "--no-rrd", "--logs", str(tmp_path / "logs"),
-                  PYTHONPATH=path)
+    res = run_cli(
+        "-p",
+        "my_plugin",
+        "run",
+        str(recipe),
+        "--json",
+        "--no-rrd",
+        "--logs",
+        str(tmp_path / "logs"),
+        PYTHONPATH=path,
+    )
     assert res.returncode == 0, res.stderr
     assert res.json()["outputs"] == {"v": 63.0}
 

@@ -28,7 +28,19 @@ def test_recipe_validates_and_dry_runs(recipe: Path, tmp_path, rerun_env) -> Non
 
 def test_bench_tour_is_deterministic(tmp_path, rerun_env) -> None:
     recipe = ROOT / "recipes" / "bench_tour.yaml"
-    runs = [run_cli("run", str(recipe), "--dry-run", "--json", "--no-rrd", "--set", f"vars.seed={seed}",
-                    "--logs", str(tmp_path)).json() for seed in (4, 4, 5)]
+    runs = [
+        run_cli(
+            "run",
+            str(recipe),
+            "--dry-run",
+            "--json",
+            "--no-rrd",
+            "--set",
+            f"vars.seed={seed}",
+            "--logs",
+            str(tmp_path),
+        ).json()
+        for seed in (4, 4, 5)
+    ]
     assert runs[0]["outputs"] == runs[1]["outputs"]
     assert runs[0]["outputs"]["mean_grey_l"] != runs[2]["outputs"]["mean_grey_l"]

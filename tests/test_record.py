@@ -38,8 +38,15 @@ def last_event(run_dir: Path) -> dict:
 
 @pytest.mark.parametrize(("how", "status"), [("measurement", "failed"), ("crash", "failed")])
 def test_failed_runs_leave_a_complete_record(tmp_path, rerun_env, how, status) -> None:
-    res = run_cli("run", str(recipe(tmp_path, how)), "--dry-run", "--json", "--logs", str(tmp_path / "logs"),
-                  HOME=rerun_env["HOME"])
+    res = run_cli(
+        "run",
+        str(recipe(tmp_path, how)),
+        "--dry-run",
+        "--json",
+        "--logs",
+        str(tmp_path / "logs"),
+        HOME=rerun_env["HOME"],
+    )
     assert res.returncode == 1 and "Traceback" not in res.stderr
     run_dir = Path(res.json()["run_dir"])
     assert res.json()["status"] == status
@@ -51,9 +58,21 @@ def test_failed_runs_leave_a_complete_record(tmp_path, rerun_env, how, status) -
 def test_sigint_leaves_a_complete_record(tmp_path, rerun_env) -> None:
     logs = tmp_path / "logs"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "microalign.engine.cli", "run", str(recipe(tmp_path, "sleep")), "--dry-run",
-         "--json", "--logs", str(logs)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=cli_env(HOME=rerun_env["HOME"]),
+        [
+            sys.executable,
+            "-m",
+            "microalign.engine.cli",
+            "run",
+            str(recipe(tmp_path, "sleep")),
+            "--dry-run",
+            "--json",
+            "--logs",
+            str(logs),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=cli_env(HOME=rerun_env["HOME"]),
     )
     deadline = time.monotonic() + 60
     while not any('"step":"end"' in p.read_text() for p in logs.glob("*/events.jsonl")):

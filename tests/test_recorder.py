@@ -45,8 +45,9 @@ def frame(dtype: type = np.uint8, seed: int = 0, shape: tuple[int, int] = (96, 1
 
 
 def fake_run(tmp_path: Path, run_id: str = "run-1", **options: Any) -> RunInfo:
-    return RunInfo(run_id, "test-recipe", tmp_path / run_id, False, time.time(),
-                   RecordingOptions(**options), ("L", "R"))
+    return RunInfo(
+        run_id, "test-recipe", tmp_path / run_id, False, time.time(), RecordingOptions(**options), ("L", "R")
+    )
 
 
 def drive(run: RunInfo, frames: dict[str, Any] | None = None, status: str = "succeeded") -> Path:
@@ -58,7 +59,8 @@ def drive(run: RunInfo, frames: dict[str, Any] | None = None, status: str = "suc
     for cam, img in frames.items():
         recorder.microalign_value_logged(run, grab, v.Image(cam, img, {"exposure_ms": 5.0}))
     recorder.microalign_value_logged(
-        run, grab, v.Points2D("L", "edge", np.array([[10.5, 20.0], [30.0, 40.25]])))
+        run, grab, v.Points2D("L", "edge", np.array([[10.5, 20.0], [30.0, 40.25]]))
+    )
     recorder.microalign_value_logged(run, grab, v.Circle2D("L", "silhouette", (64.0, 40.0), 20.0))
     recorder.microalign_step_finished(run, grab, StepResult("ok", 0.012, {"n": 2}))
     fit = StepInfo("fit", "fit.ellipse", 1, (1,))
@@ -108,9 +110,18 @@ def test_a_run_verifies_with_every_entity_timeline_and_blueprint(
     rrd = drive(fake_run(tmp_path))
     assert_verifies(rerun_env, rrd)
     assert {
-        "/cams/L/image", "/cams/R/image", "/cams/L/image/edge", "/cams/L/image/silhouette",
-        r"/cams/R/image/hole\ rim", "/cams/R/image/axis", "/world", "/world/hole_vector",
-        "/world/cams/L", "/angles/theta_x", "/scalars/sharpness", "/log",
+        "/cams/L/image",
+        "/cams/R/image",
+        "/cams/L/image/edge",
+        "/cams/L/image/silhouette",
+        r"/cams/R/image/hole\ rim",
+        "/cams/R/image/axis",
+        "/world",
+        "/world/hole_vector",
+        "/world/cams/L",
+        "/angles/theta_x",
+        "/scalars/sharpness",
+        "/log",
     } <= entities(rrd)
     reader = RrdReader(rrd)
     assert [s.recording_id for s in reader.recordings()] == ["run-1"]
@@ -134,7 +145,7 @@ def test_a_run_verifies_with_every_entity_timeline_and_blueprint(
     lines = log_lines(rrd)
     assert lines[0][1].startswith("run run-1 of recipe 'test-recipe' started")
     assert ("WARN", "[fit] fit converged") in lines
-    assert any(t.startswith("step fit: ok in 0.003 s\noutputs: {\"angle_deg\"") for _, t in lines)
+    assert any(t.startswith('step fit: ok in 0.003 s\noutputs: {"angle_deg"') for _, t in lines)
     assert lines[-1] == ("INFO", "run run-1 succeeded")
     [blueprint] = reader.blueprints()
     origins = set()
@@ -171,9 +182,7 @@ def test_jpeg_mode_is_smaller_and_encodes_uint16_too(tmp_path: Path) -> None:
         assert not cells(jpeg, f"/cams/{cam}/image", "Image:buffer")
 
 
-def test_bad_values_become_warnings_and_the_run_goes_on(
-    tmp_path: Path, rerun_env: dict[str, str]
-) -> None:
+def test_bad_values_become_warnings_and_the_run_goes_on(tmp_path: Path, rerun_env: dict[str, str]) -> None:
     run = fake_run(tmp_path)
     recorder.microalign_run_started(run)
     step = StepInfo("measure", "measure", 0)
@@ -190,7 +199,8 @@ def test_bad_values_become_warnings_and_the_run_goes_on(
     ):
         recorder.microalign_value_logged(run, step, bad)  # type: ignore[arg-type]
     recorder.microalign_value_logged(
-        run, step, v.Points2D("L", "edge", np.array([[1.0, 2.0], [np.nan, 3.0]])))
+        run, step, v.Points2D("L", "edge", np.array([[1.0, 2.0], [np.nan, 3.0]]))
+    )
     recorder.microalign_step_finished(run, step, StepResult("ok", 0.1))
     recorder.microalign_run_finished(run, {"status": "succeeded"})
     rrd = run.run_dir / "run.rrd"
@@ -202,9 +212,7 @@ def test_bad_values_become_warnings_and_the_run_goes_on(
     assert pos.as_py() == [[1.0, 2.0]]  # the NaN row dropped, the good one kept
 
 
-def test_failed_and_aborted_runs_verify_and_say_so(
-    tmp_path: Path, rerun_env: dict[str, str]
-) -> None:
+def test_failed_and_aborted_runs_verify_and_say_so(tmp_path: Path, rerun_env: dict[str, str]) -> None:
     run = fake_run(tmp_path)
     recorder.microalign_run_started(run)
     step = StepInfo("focus", "focus", 0)
@@ -245,8 +253,9 @@ raise RuntimeError("boom")
 def test_a_crashed_process_keeps_every_finished_step(
     tmp_path: Path, rerun_env: dict[str, str], how: str
 ) -> None:
-    proc = subprocess.run([sys.executable, "-c", CRASH, str(tmp_path), how],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-c", CRASH, str(tmp_path), how], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode != 0
     rrd = tmp_path / "run.rrd"
     if how == "raise":  # an uncaught exception still leaves a complete file
@@ -298,8 +307,9 @@ def test_live_viewers_out_of_reach_are_skipped_quickly(
 def grpc_server(rerun_env: dict[str, str]) -> Iterator[tuple[subprocess.Popen[bytes], int]]:
     port = free_port()
     cmd = [str(rerun_executable()), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)]
-    server = subprocess.Popen(cmd, env=rerun_env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
+    server = subprocess.Popen(
+        cmd, env=rerun_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         try:

@@ -29,8 +29,14 @@ def write(tmp_path: Path, text: str, name: str = "r.yaml") -> Path:
 def run(tmp_path: Path, plugins, text: str, *sets: str, dry_run: bool = True):
     path = write(tmp_path, text)
     compiled = load_recipe(path, plugins.registry, sets)
-    runner = Runner(compiled, Observers(plugins.pm), dry_run=dry_run, logs_dir=tmp_path / "logs",
-                    recording=RecordingOptions(enabled=False), recipe_dir=tmp_path)
+    runner = Runner(
+        compiled,
+        Observers(plugins.pm),
+        dry_run=dry_run,
+        logs_dir=tmp_path / "logs",
+        recording=RecordingOptions(enabled=False),
+        recipe_dir=tmp_path,
+    )
     return runner.run()
 
 
@@ -79,7 +85,9 @@ def test_forward_reference_inside_a_loop_is_refused(tmp_path, plugins) -> None:
 
 
 def test_closed_loop_runs_until_its_condition(tmp_path, plugins) -> None:
-    text = LOOP.replace("JOURNAL", str(tmp_path / "j")).replace("${nxt.sum * climb_count.sum}", "${nxt.sum * vars.step}")
+    text = LOOP.replace("JOURNAL", str(tmp_path / "j")).replace(
+        "${nxt.sum * climb_count.sum}", "${nxt.sum * vars.step}"
+    )
     # iteration k moves to (step + start) * step = 6 at once: converges after one iteration
     result = run(tmp_path, plugins, text)
     assert result.status == "succeeded"
@@ -105,7 +113,11 @@ def test_max_iterations_reported_and_devices_stopped(tmp_path, plugins) -> None:
     ("how", "status", "message"),
     [
         ("measurement", "failed", "step 'boom' (toy.fail): the circle fit is degenerate: 2 points"),
-        ("crash", "failed", "step 'boom' (toy.fail): internal error in plugin 'toy_plugin': ZeroDivisionError: division by zero"),
+        (
+            "crash",
+            "failed",
+            "step 'boom' (toy.fail): internal error in plugin 'toy_plugin': ZeroDivisionError: division by zero",
+        ),
         ("wrong_outputs", "failed", "step 'boom' (toy.fail): plugin error"),
     ],
 )
@@ -199,18 +211,34 @@ def test_devices_open_after_the_devices_they_name(tmp_path, plugins) -> None:
 
 def test_sigint_aborts_with_devices_stopped_and_record_closed(tmp_path) -> None:
     journal = tmp_path / "j"
-    path = write(tmp_path, f"""
+    path = write(
+        tmp_path,
+        f"""
         name: interrupted
         devices:
           stage: {{use: toy.stage, with: {{journal: {journal}}}}}
         steps:
           - {{id: mv, use: toy.move, with: {{stage: stage, position_um: 2}}}}
           - {{id: nap, use: toy.fail, with: {{how: sleep, seconds: 60}}}}
-    """)
+    """,
+    )
     proc = subprocess.Popen(
-        [sys.executable, "-m", "microalign.engine.cli", "run", str(path), "--dry-run", "--json",
-         "--no-rrd", "--logs", str(tmp_path / "logs")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=cli_env(),
+        [
+            sys.executable,
+            "-m",
+            "microalign.engine.cli",
+            "run",
+            str(path),
+            "--dry-run",
+            "--json",
+            "--no-rrd",
+            "--logs",
+            str(tmp_path / "logs"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=cli_env(),
     )
     deadline = time.monotonic() + 30
     while "stage move 2.0" not in journal_lines(journal):
@@ -240,16 +268,22 @@ def test_observer_failure_is_contained(tmp_path, plugins) -> None:
     seen: list[str] = []
     plugins.pm.register(Broken(), name="broken-observer")
     try:
-        path = write(tmp_path, "name: o\nsteps:\n  - {id: a, use: toy.add, with: {a: 1}}\n  - {id: b, use: toy.add, with: {a: 2}}\n")
+        path = write(
+            tmp_path,
+            "name: o\nsteps:\n  - {id: a, use: toy.add, with: {a: 1}}\n  - {id: b, use: toy.add, with: {a: 2}}\n",
+        )
         compiled = load_recipe(path, plugins.registry)
         obs = Observers(plugins.pm, on_error=seen.append)
-        result = Runner(compiled, obs, dry_run=True, logs_dir=tmp_path / "logs",
-                        recording=RecordingOptions(enabled=False)).run()
+        result = Runner(
+            compiled, obs, dry_run=True, logs_dir=tmp_path / "logs", recording=RecordingOptions(enabled=False)
+        ).run()
     finally:
         plugins.pm.unregister(name="broken-observer")
     assert result.status == "succeeded"
-    assert seen == ["observer 'broken-observer' failed in microalign_step_finished (RuntimeError: observer bug); "
-                    "it is detached for the rest of the run"]
+    assert seen == [
+        "observer 'broken-observer' failed in microalign_step_finished (RuntimeError: observer bug); "
+        "it is detached for the rest of the run"
+    ]
 
 
 def test_steps_cannot_reach_the_ground_truth(tmp_path) -> None:
@@ -264,6 +298,8 @@ def test_steps_cannot_reach_the_ground_truth(tmp_path) -> None:
     bench = SimBench(SimBench.device_type.params(), DeviceContext("bench", devices, FakeClock(), tmp_path))
     devices["bench"] = bench
     assert isinstance(bench, GroundTruth)
-    ctx = StepContext(StepInfo("peek", "toy.add", 0), devices, FakeClock(), StepLogger(lambda v: None), tmp_path)
+    ctx = StepContext(
+        StepInfo("peek", "toy.add", 0), devices, FakeClock(), StepLogger(lambda v: None), tmp_path
+    )
     with pytest.raises(MicroalignError, match="device 'bench' holds the simulation's ground truth"):
         ctx.device("bench", object)

@@ -21,10 +21,25 @@ def problems(text: str) -> list[str]:
 @pytest.mark.parametrize(
     ("text", "value"),
     [
-        ("1e-3", 0.001), ("-2.5E2", -250.0), ("7", 7), ("0x1f", 31), ("0o17", 15), (".inf", math.inf),
-        ("true", True), ("False", False), ("yes", "yes"), ("no", "no"), ("on", "on"), ("~", None),
-        ("null", None), ("'3'", "3"), ('"1e-3"', "1e-3"), ("!!str 3", "3"), ("!!float 3", 3.0),
-        ("2026-01-01", "2026-01-01"), ("1_000", "1_000"),
+        ("1e-3", 0.001),
+        ("-2.5E2", -250.0),
+        ("7", 7),
+        ("0x1f", 31),
+        ("0o17", 15),
+        (".inf", math.inf),
+        ("true", True),
+        ("False", False),
+        ("yes", "yes"),
+        ("no", "no"),
+        ("on", "on"),
+        ("~", None),
+        ("null", None),
+        ("'3'", "3"),
+        ('"1e-3"', "1e-3"),
+        ("!!str 3", "3"),
+        ("!!float 3", 3.0),
+        ("2026-01-01", "2026-01-01"),
+        ("1_000", "1_000"),
     ],
 )
 def test_scalars_follow_the_yaml_1_2_core_schema(text: str, value: object) -> None:
@@ -44,18 +59,29 @@ def test_every_key_and_value_is_located() -> None:
     ("text", "expected"),
     [
         ("a: 1\nb: 2\na: 3\n", "r.yaml:3:1: duplicate key 'a' (first given at line 1)"),
-        ("a: !!python/object/apply:os.system [ls]\n",
-         "r.yaml:1:4: tag !!python/object/apply:os.system is not allowed; use plain values"),
+        (
+            "a: !!python/object/apply:os.system [ls]\n",
+            "r.yaml:1:4: tag !!python/object/apply:os.system is not allowed; use plain values",
+        ),
         ("a: !custom 3\n", "r.yaml:1:4: tag '!custom' is not allowed (recipes hold plain data only)"),
         ("a: !!binary aGk=\n", "r.yaml:1:4: tag !!binary is not allowed; use plain values"),
         ("a: &x [*x]\n", "r.yaml:1:4: recursive alias: a node contains itself"),
-        ("base: &b {k: 1}\nc: {<<: *b}\n", "r.yaml:2:5: merge keys (<<) are not supported; write the keys out"),
+        (
+            "base: &b {k: 1}\nc: {<<: *b}\n",
+            "r.yaml:2:5: merge keys (<<) are not supported; write the keys out",
+        ),
         ("? [1, 2]\n: v\n", "r.yaml:1:3: a key must be a plain string, not a list or mapping"),
         ("3: v\n", "r.yaml:1:1: key '3' must be a string (quote it)"),
         ("a: !!int x\n", "r.yaml:1:4: 'x' is not a valid !!int"),
-        ("a: [1, 2\n", "r.yaml:1:4: invalid YAML: this '[' is never closed (expected ',' or ']', but got "
-         "'<stream end>' at line 2, column 1)"),
-        ("a: 1\n---\nb: 2\n", "r.yaml:2:1: invalid YAML: expected a single document in the stream, but found another document"),
+        (
+            "a: [1, 2\n",
+            "r.yaml:1:4: invalid YAML: this '[' is never closed (expected ',' or ']', but got "
+            "'<stream end>' at line 2, column 1)",
+        ),
+        (
+            "a: 1\n---\nb: 2\n",
+            "r.yaml:2:1: invalid YAML: expected a single document in the stream, but found another document",
+        ),
     ],
 )
 def test_refused_constructs_are_located(text: str, expected: str) -> None:

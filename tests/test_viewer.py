@@ -72,9 +72,7 @@ def refused(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) != 0
 
 
-def test_serves_the_viewer_and_the_recording_then_stops_everything(
-    rrd: Path, quiet_home: None
-) -> None:
+def test_serves_the_viewer_and_the_recording_then_stops_everything(rrd: Path, quiet_home: None) -> None:
     with serve_web(rrd) as server:
         server.wait_ready(30)
         procs = family(server)

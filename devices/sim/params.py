@@ -17,9 +17,18 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 from microalign.engine.protocols import Stacking
 
 __all__ = [
-    "PAPER_ROTATIONS", "PAPER_SCALES", "BenchParams", "CameraParams", "HoleParams",
-    "ManipulatorParams", "OpticsParams", "PlatformParams", "SensorParams", "SphereParams",
-    "TubeParams", "nearest_rotation",
+    "PAPER_ROTATIONS",
+    "PAPER_SCALES",
+    "BenchParams",
+    "CameraParams",
+    "HoleParams",
+    "ManipulatorParams",
+    "OpticsParams",
+    "PlatformParams",
+    "SensorParams",
+    "SphereParams",
+    "TubeParams",
+    "nearest_rotation",
 ]
 
 Vec3 = tuple[float, float, float]
@@ -39,8 +48,10 @@ ORTHONORMAL_TOLERANCE = 0.02
 def _unit(v: Vec3) -> Vec3:
     norm = float(np.linalg.norm(v))
     if norm < 1e-9:
-        raise ValueError(f"{list(v)} is a zero vector and has no direction: give a non-zero "
-                         "vector in the manipulator frame (it is normalised)")
+        raise ValueError(
+            f"{list(v)} is a zero vector and has no direction: give a non-zero "
+            "vector in the manipulator frame (it is normalised)"
+        )
     x, y, z = (float(c) / norm for c in v)
     return (x, y, z)
 
@@ -61,20 +72,26 @@ def nearest_rotation(rows: Rows, what: str) -> NDArray[np.float64]:
     m = np.asarray(rows, dtype=float)
     det = float(np.linalg.det(m))
     if det <= 0:
-        raise ValueError(f"{what}: rotation has determinant {det:.4f} <= 0; columns n, o, a "
-                         "must be a right-handed orthonormal frame (a = n x o)")
+        raise ValueError(
+            f"{what}: rotation has determinant {det:.4f} <= 0; columns n, o, a "
+            "must be a right-handed orthonormal frame (a = n x o)"
+        )
     gram = m.T @ m - np.eye(3)
     if np.abs(gram).max() > ORTHONORMAL_TOLERANCE:
         names = "noa"
         norms = np.sqrt(np.diag(gram) + 1)
         off = np.abs(gram - np.diag(np.diag(gram)))
         i, j = np.unravel_index(int(np.argmax(off)), off.shape)
-        bad = [f"column {names[k]} has norm {norms[k]:.4f}" for k in range(3)
-               if abs(norms[k] - 1) > ORTHONORMAL_TOLERANCE / 2]
+        bad = [
+            f"column {names[k]} has norm {norms[k]:.4f}"
+            for k in range(3)
+            if abs(norms[k] - 1) > ORTHONORMAL_TOLERANCE / 2
+        ]
         if off[i, j] > ORTHONORMAL_TOLERANCE:
             bad.append(f"columns {names[i]} and {names[j]} have dot product {gram[i, j]:.4f}")
-        raise ValueError(f"{what}: rotation is not orthonormal within {ORTHONORMAL_TOLERANCE}: "
-                         + "; ".join(bad))
+        raise ValueError(
+            f"{what}: rotation is not orthonormal within {ORTHONORMAL_TOLERANCE}: " + "; ".join(bad)
+        )
     u, _, vt = np.linalg.svd(m)
     rot: NDArray[np.float64] = u @ vt
     return rot
@@ -88,66 +105,71 @@ class SphereParams(_Model):
     """The hollow sphere."""
 
     radius_um: float = Field(250.0, gt=0, description="Outer radius of the sphere.")
-    centre_um: Vec3 = Field((0.0, 0.0, 0.0),
-                            description="Sphere centre (M) at the initial platform angles.")
+    centre_um: Vec3 = Field((0.0, 0.0, 0.0), description="Sphere centre (M) at the initial platform angles.")
     shell_thickness_um: float = Field(
-        12.0, gt=0, description="Shell thickness; its inner wall shows as a faint ring.")
+        12.0, gt=0, description="Shell thickness; its inner wall shows as a faint ring."
+    )
     edge_band_um: float = Field(
-        2.5, gt=0, description="Width of the dark refraction band inside the silhouette.")
-    edge_transmission: float = Field(0.18, ge=0, le=1,
-                                     description="Transmission of the refraction band.")
+        2.5, gt=0, description="Width of the dark refraction band inside the silhouette."
+    )
+    edge_transmission: float = Field(0.18, ge=0, le=1, description="Transmission of the refraction band.")
     interior_transmission: float = Field(
-        0.8, ge=0, le=1, description="Transmission of the sphere inside the band.")
+        0.8, ge=0, le=1, description="Transmission of the sphere inside the band."
+    )
 
 
 class HoleParams(_Model):
     """The hole: a short cylinder into the shell."""
 
     vector: UnitVector = Field(
-        (-0.0599, 0.1073, 0.9924), description="Hole direction at the initial platform angles: "
-        "from the sphere centre out through the hole centre (M); normalised.")
+        (-0.0599, 0.1073, 0.9924),
+        description="Hole direction at the initial platform angles: "
+        "from the sphere centre out through the hole centre (M); normalised.",
+    )
     diameter_um: float = Field(20.0, gt=0, description="Diameter of the hole.")
     depth_um: float = Field(8.0, ge=0, description="Length of the bore into the shell.")
     rim_width_um: float = Field(1.2, gt=0, description="Width of the dark line at the rim.")
     rim_contrast: float = Field(0.55, ge=0, le=1, description="Darkness of the rim line.")
-    bottom_contrast: float = Field(0.25, ge=0, le=1,
-                                   description="Darkness of the line at the bore's bottom edge.")
-    wall_contrast: float = Field(0.15, ge=0, le=1,
-                                 description="Darkening where the bore's wall is seen.")
-    interior_gain: float = Field(0.12, ge=0, le=1,
-                                 description="Brightening where one sees through the bore.")
+    bottom_contrast: float = Field(
+        0.25, ge=0, le=1, description="Darkness of the line at the bore's bottom edge."
+    )
+    wall_contrast: float = Field(0.15, ge=0, le=1, description="Darkening where the bore's wall is seen.")
+    interior_gain: float = Field(0.12, ge=0, le=1, description="Brightening where one sees through the bore.")
 
 
 class TubeParams(_Model):
     """The glass tube on the manipulator."""
 
     vector: UnitVector = Field(
-        (0.0303, 0.0115, 0.9995), description="Tube axis from the tip towards the body (M); "
-        "normalised.")
+        (0.0303, 0.0115, 0.9995), description="Tube axis from the tip towards the body (M); normalised."
+    )
     outer_diameter_um: float = Field(17.0, gt=0, description="Outer diameter of the tube.")
     wall_thickness_um: float = Field(1.2, gt=0, description="Glass wall thickness.")
     length_um: float = Field(3000.0, gt=0, description="Length of the tube from its tip.")
     tip_um: Vec3 | None = Field(
-        None, description="Initial tip position (M), which is the manipulator's reading; "
-        "None: standoff_um from the hole centre along the tube vector.")
-    standoff_um: float = Field(100.0, description="Tip distance from the hole centre when "
-                               "tip_um is None.")
-    wall_transmission: float = Field(0.3, ge=0, le=1,
-                                     description="Transmission of the walls seen edge-on.")
-    lumen_transmission: float = Field(0.92, ge=0, le=1,
-                                      description="Transmission of the tube between its walls.")
+        None,
+        description="Initial tip position (M), which is the manipulator's reading; "
+        "None: standoff_um from the hole centre along the tube vector.",
+    )
+    standoff_um: float = Field(100.0, description="Tip distance from the hole centre when tip_um is None.")
+    wall_transmission: float = Field(0.3, ge=0, le=1, description="Transmission of the walls seen edge-on.")
+    lumen_transmission: float = Field(
+        0.92, ge=0, le=1, description="Transmission of the tube between its walls."
+    )
 
 
 class PlatformParams(_Model):
     """The two-axis rotary platform carrying the sphere."""
 
-    stacking: Stacking = Field("Rx.Ry", description="'Rx.Ry': R = Rx(theta_x) @ Ry(theta_y); "
-                               "'Ry.Rx': R = Ry(theta_y) @ Rx(theta_x).")
+    stacking: Stacking = Field(
+        "Rx.Ry", description="'Rx.Ry': R = Rx(theta_x) @ Ry(theta_y); 'Ry.Rx': R = Ry(theta_y) @ Rx(theta_x)."
+    )
     limits_x_deg: Limits = Field((-30.0, 30.0), description="Limits of theta_x.")
     limits_y_deg: Limits = Field((-30.0, 30.0), description="Limits of theta_y.")
     initial_deg: Pair = Field((0.0, 0.0), description="Initial (theta_x, theta_y).")
     rotation_centre_um: Vec3 | None = Field(
-        None, description="Point the platform turns about (M); None: the sphere centre.")
+        None, description="Point the platform turns about (M); None: the sphere centre."
+    )
 
 
 class ManipulatorParams(_Model):
@@ -163,25 +185,30 @@ class OpticsParams(_Model):
     """The microscopes' optics (both cameras)."""
 
     numerical_aperture: float = Field(
-        0.28, gt=0, lt=1, description="NA; depth of field = wavelength / (2 NA^2).")
+        0.28, gt=0, lt=1, description="NA; depth of field = wavelength / (2 NA^2)."
+    )
     wavelength_um: float = Field(0.55, gt=0, description="Illumination wavelength.")
     perspective_distance_um: float | None = Field(
-        None, gt=0, description="Slight perspective: magnification D/(D + depth) per object; "
-        "None: orthographic.")
+        None,
+        gt=0,
+        description="Slight perspective: magnification D/(D + depth) per object; None: orthographic.",
+    )
 
 
 class SensorParams(_Model):
     """Exposure, noise and the optional realism knobs (both cameras)."""
 
     bit_depth: Literal[8, 10, 12, 16] = Field(8, description="Bits per pixel (uint8 or uint16).")
-    background_level: float = Field(0.78, gt=0, le=1,
-                                    description="Background brightness, fraction of full scale.")
+    background_level: float = Field(
+        0.78, gt=0, le=1, description="Background brightness, fraction of full scale."
+    )
     full_well_e: float = Field(8000.0, gt=0, description="Electrons at full scale (shot noise).")
     read_noise_e: float = Field(30.0, ge=0, description="Read noise, electrons rms.")
     noise: bool = Field(True, description="Add shot and read noise.")
-    gradient: tuple[Annotated[float, Field(ge=-1, le=1)], Annotated[float, Field(ge=-1, le=1)]] = (
-        Field((0.06, -0.04), description="Illumination change across the width and the height, "
-              "as fractions of the background."))
+    gradient: tuple[Annotated[float, Field(ge=-1, le=1)], Annotated[float, Field(ge=-1, le=1)]] = Field(
+        (0.06, -0.04),
+        description="Illumination change across the width and the height, as fractions of the background.",
+    )
     vignetting: float = Field(0.0, ge=0, lt=1, description="Relative light loss at the corners.")
     dust_specks: int = Field(0, ge=0, le=500, description="Out-of-focus dust specks per camera.")
 
@@ -190,19 +217,23 @@ class CameraParams(_Model):
     """One camera's true calibration, image and focus stage."""
 
     rotation: Rows | None = Field(
-        None, description="^M R_c as rows (columns n, o, a in M); replaced by its nearest "
-        "rotation. None: the paper's (for L or R).")
+        None,
+        description="^M R_c as rows (columns n, o, a in M); replaced by its nearest "
+        "rotation. None: the paper's (for L or R).",
+    )
     scale_um_per_px: Pair | None = Field(None, description="(k_x, k_y); None: the paper's.")
     image_size_px: tuple[int, int] = Field((1280, 960), description="(width, height).")
     principal_point_px: Pair | None = Field(None, description="(u0, v0); None: image centre.")
     sphere_centre_px: Pair | None = Field(
-        None, description="Where the sphere centre images; None: on the frame's mid-line, with "
-        "the hole a sixth of the frame from the edge nearest the sphere centre's image.")
-    equator_focus_um: float = Field(0.0, description="Stage position focused on the sphere "
-                                    "centre at the initial platform angles.")
+        None,
+        description="Where the sphere centre images; None: on the frame's mid-line, with "
+        "the hole a sixth of the frame from the edge nearest the sphere centre's image.",
+    )
+    equator_focus_um: float = Field(
+        0.0, description="Stage position focused on the sphere centre at the initial platform angles."
+    )
     focus_limits_um: Limits = Field((-5000.0, 5000.0), description="Focus stage travel limits.")
-    focus_initial_um: float | None = Field(None,
-                                           description="Initial stage position; None: equator.")
+    focus_initial_um: float | None = Field(None, description="Initial stage position; None: equator.")
 
     @model_validator(mode="after")
     def _check(self) -> CameraParams:
@@ -224,16 +255,18 @@ class BenchParams(_Model):
     sphere: SphereParams = Field(default_factory=SphereParams, description="The sphere.")
     hole: HoleParams = Field(default_factory=HoleParams, description="The hole in the sphere.")
     tube: TubeParams = Field(default_factory=TubeParams, description="The glass tube.")
-    platform: PlatformParams = Field(default_factory=PlatformParams,
-                                     description="The rotary platform.")
-    manipulator: ManipulatorParams = Field(default_factory=ManipulatorParams,
-                                           description="The tube's manipulator.")
+    platform: PlatformParams = Field(default_factory=PlatformParams, description="The rotary platform.")
+    manipulator: ManipulatorParams = Field(
+        default_factory=ManipulatorParams, description="The tube's manipulator."
+    )
     optics: OpticsParams = Field(default_factory=OpticsParams, description="The optics.")
     sensor: SensorParams = Field(default_factory=SensorParams, description="The image sensors.")
     cameras: dict[str, CameraParams] = Field(
-        default_factory=_cameras, min_length=1,
+        default_factory=_cameras,
+        min_length=1,
         description="Cameras by name with their true calibration: L and R (the paper's) always, "
-        "updated by what is given here, plus any others named.")
+        "updated by what is given here, plus any others named.",
+    )
 
     @field_validator("cameras", mode="before")
     @classmethod
@@ -246,24 +279,34 @@ class BenchParams(_Model):
     def _check(self) -> BenchParams:
         for name, cam in self.cameras.items():
             if name not in PAPER_ROTATIONS and (cam.rotation is None or cam.scale_um_per_px is None):
-                raise ValueError(f"camera {name!r}: give rotation and scale_um_per_px (the "
-                                 "paper's defaults exist only for L and R)")
+                raise ValueError(
+                    f"camera {name!r}: give rotation and scale_um_per_px (the "
+                    "paper's defaults exist only for L and R)"
+                )
             nearest_rotation(cam.rotation or PAPER_ROTATIONS[name], f"camera {name!r}")
             lo, hi = cam.focus_limits_um
-            for what, f in (("equator_focus_um", cam.equator_focus_um),
-                            ("focus_initial_um", cam.focus_initial_um)):
-                if f is not None and not lo <= f <= hi and (what != "equator_focus_um"
-                                                            or cam.focus_initial_um is None):
-                    raise ValueError(f"camera {name!r}: {what} {f} is outside the focus limits "
-                                     f"{list(cam.focus_limits_um)}")
+            for what, f in (
+                ("equator_focus_um", cam.equator_focus_um),
+                ("focus_initial_um", cam.focus_initial_um),
+            ):
+                if (
+                    f is not None
+                    and not lo <= f <= hi
+                    and (what != "equator_focus_um" or cam.focus_initial_um is None)
+                ):
+                    raise ValueError(
+                        f"camera {name!r}: {what} {f} is outside the focus limits {list(cam.focus_limits_um)}"
+                    )
         if self.hole.diameter_um >= 2 * self.sphere.radius_um:
             raise ValueError("hole.diameter_um must be smaller than the sphere's diameter")
         if self.tube.wall_thickness_um >= self.tube.outer_diameter_um / 2:
             raise ValueError("tube.wall_thickness_um must be less than the tube's outer radius")
         pl = self.platform
-        for axis, value, (lo, hi) in zip("xy", pl.initial_deg, (pl.limits_x_deg, pl.limits_y_deg),
-                                         strict=True):
+        for axis, value, (lo, hi) in zip(
+            "xy", pl.initial_deg, (pl.limits_x_deg, pl.limits_y_deg), strict=True
+        ):
             if not lo <= value <= hi:
-                raise ValueError(f"platform.initial_deg theta_{axis} = {value} is outside its "
-                                 f"limits {[lo, hi]}")
+                raise ValueError(
+                    f"platform.initial_deg theta_{axis} = {value} is outside its limits {[lo, hi]}"
+                )
         return self

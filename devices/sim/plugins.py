@@ -65,7 +65,8 @@ class _Params(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     bench: Annotated[str, DeviceRef(SimBench)] = Field(
-        "bench", description="Name of the sim.bench device this device belongs to.")
+        "bench", description="Name of the sim.bench device this device belongs to."
+    )
 
 
 class _SimDevice:
@@ -95,8 +96,9 @@ class _SimDevice:
     def _camera(self, camera: str) -> str:
         if camera not in self._world.views:
             known = ", ".join(self._world.views)
-            raise DeviceFault(self._name, "connect", None,
-                              f"the bench has no camera {camera!r} (cameras: {known})")
+            raise DeviceFault(
+                self._name, "connect", None, f"the bench has no camera {camera!r} (cameras: {known})"
+            )
         return camera
 
     def _travel(self, distance: float, speed: float | None) -> None:
@@ -118,8 +120,9 @@ class SimCameraParams(_Params):
     """Parameters of sim.camera."""
 
     camera: str = Field(description="Which camera of the bench this is (L or R by default).")
-    frame_time_s: float = Field(0.0, ge=0, description="Simulated exposure and readout time "
-                                "of one frame, spent on the run's clock.")
+    frame_time_s: float = Field(
+        0.0, ge=0, description="Simulated exposure and readout time of one frame, spent on the run's clock."
+    )
 
 
 @device("sim.camera", params=SimCameraParams, simulated=True)
@@ -141,8 +144,12 @@ class SimCamera(_SimDevice):
         self._clock.sleep(self._frame_time_s)
         seq = self._world.frame_count(self._cam)
         image = self._world.grab(self._cam)
-        meta = {"camera": self._cam, "sequence": seq, "bit_depth": int(image.dtype.itemsize * 8),
-                "simulated": True}
+        meta = {
+            "camera": self._cam,
+            "sequence": seq,
+            "bit_depth": int(image.dtype.itemsize * 8),
+            "simulated": True,
+        }
         return Frame(image, self._clock.wall(), meta)
 
 
@@ -150,8 +157,7 @@ class SimFocusStageParams(_Params):
     """Parameters of sim.focus_stage."""
 
     camera: str = Field(description="The camera whose focus this stage moves (L or R).")
-    speed_um_per_s: float | None = Field(None, gt=0,
-                                         description="Simulated speed; None: moves are instant.")
+    speed_um_per_s: float | None = Field(None, gt=0, description="Simulated speed; None: moves are instant.")
 
 
 @device("sim.focus_stage", params=SimFocusStageParams, simulated=True)
@@ -185,8 +191,7 @@ class SimFocusStage(_SimDevice):
 class SimManipulatorParams(_Params):
     """Parameters of sim.manipulator."""
 
-    speed_um_per_s: float | None = Field(None, gt=0,
-                                         description="Simulated speed; None: moves are instant.")
+    speed_um_per_s: float | None = Field(None, gt=0, description="Simulated speed; None: moves are instant.")
 
 
 @device("sim.manipulator", params=SimManipulatorParams, simulated=True)
@@ -206,8 +211,7 @@ class SimManipulator(_SimDevice):
         before = self._world.manipulator_um()
         self._world.move_manipulator((x, y, z), self._name)
         after = self._world.manipulator_um()
-        self._travel(sum((a - b) ** 2 for a, b in zip(after, before, strict=True)) ** 0.5,
-                     self._speed)
+        self._travel(sum((a - b) ** 2 for a, b in zip(after, before, strict=True)) ** 0.5, self._speed)
 
     def move_by(self, delta_um: Vec3) -> None:
         """Move by ``delta_um`` from the current reading."""
@@ -227,8 +231,7 @@ class SimManipulator(_SimDevice):
 class SimPlatformParams(_Params):
     """Parameters of sim.platform."""
 
-    speed_deg_per_s: float | None = Field(None, gt=0,
-                                          description="Simulated speed; None: turns are instant.")
+    speed_deg_per_s: float | None = Field(None, gt=0, description="Simulated speed; None: turns are instant.")
 
 
 @device("sim.platform", params=SimPlatformParams, simulated=True)

@@ -49,8 +49,9 @@ from microalign.devices.sim.scene import (
 __all__ = ["render"]
 
 
-def render(scene: Scene, view: View, sensor: Sensor, focus_um: float,
-           rng: np.random.Generator) -> NDArray[np.uint8] | NDArray[np.uint16]:
+def render(
+    scene: Scene, view: View, sensor: Sensor, focus_um: float, rng: np.random.Generator
+) -> NDArray[np.uint8] | NDArray[np.uint16]:
     """One frame, shape ``(height, width)``, ``uint8`` (bit depth 8) or ``uint16``.
 
     ``focus_um`` is the depth (``a.(p - p_c)``, um) of the focal plane. Only the noise uses
@@ -81,14 +82,15 @@ def _background(view: View, sensor: Sensor) -> F32:
             u0, v0, bw, bh = box
             du = (np.arange(u0, u0 + bw) - cu)[None, :]
             dv = (np.arange(v0, v0 + bh) - cv)[:, None]
-            bg[v0:v0 + bh, u0:u0 + bw] *= 1.0 - depth * np.exp(-(du * du + dv * dv) / (2 * rad**2))
+            bg[v0 : v0 + bh, u0 : u0 + bw] *= 1.0 - depth * np.exp(-(du * du + dv * dv) / (2 * rad**2))
     out = np.ascontiguousarray(bg, dtype=np.float32)
     out.flags.writeable = False
     return out
 
 
-def _profile(steps: tuple[tuple[float, float], ...], s: NDArray[np.floating],
-             sigma: float) -> NDArray[np.floating]:
+def _profile(
+    steps: tuple[tuple[float, float], ...], s: NDArray[np.floating], sigma: float
+) -> NDArray[np.floating]:
     """Transmission of a step profile at signed distances ``s`` (um) blurred by ``sigma``."""
     t = np.ones_like(s)
     for s0, delta in steps:
@@ -97,8 +99,12 @@ def _profile(steps: tuple[tuple[float, float], ...], s: NDArray[np.floating],
 
 
 @lru_cache(maxsize=4)
-def _sphere_base(view: View, sensor: Sensor, geom: tuple[float, float, float, float, float],
-                 steps: tuple[tuple[float, float], ...]) -> tuple[F32, NDArray[np.intp], F32, F32]:
+def _sphere_base(
+    view: View,
+    sensor: Sensor,
+    geom: tuple[float, float, float, float, float],
+    steps: tuple[tuple[float, float], ...],
+) -> tuple[F32, NDArray[np.intp], F32, F32]:
     """For a sphere image ``geom = (u, v, kx, ky, R)``: the frame with the unblurred profile,
     and the pixels near the silhouette sorted by signed distance (flat index, s um, background)."""
     cu, cv, kx, ky, radius = geom
@@ -131,7 +137,8 @@ def _sphere(img: F32, scene: Scene, view: View, sensor: Sensor, focus_um: float)
     grid = np.linspace(lo, hi, max(16, math.ceil((hi - lo) / (sigma / 20))))
     table = _profile(sph.steps, grid, sigma)
     template, order, s_sorted, bg_sorted = _sphere_base(
-        view, sensor, (cu, cv, kx, ky, sph.radius_um), sph.steps)
+        view, sensor, (cu, cv, kx, ky, sph.radius_um), sph.steps
+    )
     np.copyto(img, template)
     st = stride(2 * sigma / (kx + ky))
     if st == 1:
@@ -151,7 +158,7 @@ def _sphere(img: F32, scene: Scene, view: View, sensor: Sensor, focus_um: float)
         return out
 
     bg = _background(view, sensor)
-    img[v0:v0 + h, u0:u0 + w] = bg[v0:v0 + h, u0:u0 + w] * eval_box(layer, u0, v0, w, h, st)
+    img[v0 : v0 + h, u0 : u0 + w] = bg[v0 : v0 + h, u0 : u0 + w] * eval_box(layer, u0, v0, w, h, st)
 
 
 class _HoleImage(NamedTuple):
@@ -188,11 +195,19 @@ def _hole_image(scene: Scene, view: View) -> _HoleImage:
     minor = perp if perp @ np.array([n @ e1, o @ e1]) >= 0 else -perp
     off = -hole.depth_um * np.array([n @ h, o @ h])
     return _HoleImage(
-        cu, cv, z, view.scale[0] / m, view.scale[1] / m, (float(major[0]), float(major[1])),
-        (float(minor[0]), float(minor[1])), hole.radius_um,
+        cu,
+        cv,
+        z,
+        view.scale[0] / m,
+        view.scale[1] / m,
+        (float(major[0]), float(major[1])),
+        (float(minor[0]), float(minor[1])),
+        hole.radius_um,
         max(hole.radius_um * abs(float(a @ h)), 1e-3 * hole.radius_um),
-        float(a @ e1) * hole.radius_um, (float(off @ major), float(off @ minor)),
-        z - hole.depth_um * float(a @ h))
+        float(a @ e1) * hole.radius_um,
+        (float(off @ major), float(off @ minor)),
+        z - hole.depth_um * float(a @ h),
+    )
 
 
 def _hole_fields(g: _HoleImage, uu: FA, vv: FA) -> tuple[FA, FA, FA, FA]:
@@ -205,8 +220,9 @@ def _hole_fields(g: _HoleImage, uu: FA, vv: FA) -> tuple[FA, FA, FA, FA]:
     return d_rim, g.z + g.tilt * qn / g.b, d_bot, g.z_bottom + g.tilt * qb / g.b
 
 
-def _hole_transmission(scene: Scene, g: _HoleImage, fields: tuple[F32, F32, F32, F32],
-                       focus_um: float) -> F32:
+def _hole_transmission(
+    scene: Scene, g: _HoleImage, fields: tuple[F32, F32, F32, F32], focus_um: float
+) -> F32:
     hole, opt = scene.hole, scene.optics
     d_rim, z_rim, d_bot, z_bot = fields
     pix = (g.kx**2 + g.ky**2) / 24
@@ -214,7 +230,7 @@ def _hole_transmission(scene: Scene, g: _HoleImage, fields: tuple[F32, F32, F32,
     s_bot = opt.sigma_um(z_bot - focus_um, pix).astype(np.float32)
     half = hole.rim_width_um / 2
     in_rim, in_bot = phi(-d_rim / s_rim), phi(-d_bot / s_bot)
-    t = (1.0 - hole.rim_contrast * line(d_rim, half, s_rim))
+    t = 1.0 - hole.rim_contrast * line(d_rim, half, s_rim)
     t *= 1.0 - hole.bottom_contrast * line(d_bot, half, s_bot)
     t *= 1.0 - hole.wall_contrast * (in_rim + in_bot - 2.0 * in_rim * in_bot)  # crosses the bore wall once
     t *= 1.0 + hole.interior_gain * in_rim * in_bot
@@ -222,18 +238,19 @@ def _hole_transmission(scene: Scene, g: _HoleImage, fields: tuple[F32, F32, F32,
 
 
 @lru_cache(maxsize=8)
-def _hole_cached(g: _HoleImage, size: tuple[int, int], reach_um: float
-                 ) -> tuple[tuple[int, int, int, int], tuple[F32, F32, F32, F32]] | None:
+def _hole_cached(
+    g: _HoleImage, size: tuple[int, int], reach_um: float
+) -> tuple[tuple[int, int, int, int], tuple[F32, F32, F32, F32]] | None:
     """The hole's fields on full-resolution pixels within ``reach_um`` of its extent."""
-    box = clip_box(size, g.cu - reach_um / g.kx, g.cu + reach_um / g.kx,
-                   g.cv - reach_um / g.ky, g.cv + reach_um / g.ky)
+    box = clip_box(
+        size, g.cu - reach_um / g.kx, g.cu + reach_um / g.kx, g.cv - reach_um / g.ky, g.cv + reach_um / g.ky
+    )
     if box is None:
         return None
     u0, v0, w, h = box
     uu = np.arange(u0, u0 + w, dtype=np.float32)[None, :]
     vv = np.arange(v0, v0 + h, dtype=np.float32)[:, None]
-    fields = tuple(np.ascontiguousarray(np.broadcast_to(f, (h, w)))
-                   for f in _hole_fields(g, uu, vv))
+    fields = tuple(np.ascontiguousarray(np.broadcast_to(f, (h, w))) for f in _hole_fields(g, uu, vv))
     return box, fields  # type: ignore[return-value]
 
 
@@ -255,17 +272,19 @@ def _hole(img: F32, scene: Scene, view: View, focus_um: float) -> None:
         if cached is None:
             return
         (cu0, cv0, cw, ch), fields = cached
-        box = clip_box(view.size, g.cu - reach / g.kx, g.cu + reach / g.kx,
-                       g.cv - reach / g.ky, g.cv + reach / g.ky)
+        box = clip_box(
+            view.size, g.cu - reach / g.kx, g.cu + reach / g.kx, g.cv - reach / g.ky, g.cv + reach / g.ky
+        )
         if box is None:
             return
         u0, v0 = max(box[0], cu0), max(box[1], cv0)
         u1, v1 = min(box[0] + box[2], cu0 + cw), min(box[1] + box[3], cv0 + ch)
-        sub = tuple(f[v0 - cv0:v1 - cv0, u0 - cu0:u1 - cu0] for f in fields)
+        sub = tuple(f[v0 - cv0 : v1 - cv0, u0 - cu0 : u1 - cu0] for f in fields)
         img[v0:v1, u0:u1] *= _hole_transmission(scene, g, sub, focus_um)  # type: ignore[arg-type]
         return
-    box = clip_box(view.size, g.cu - reach / g.kx, g.cu + reach / g.kx,
-                   g.cv - reach / g.ky, g.cv + reach / g.ky)
+    box = clip_box(
+        view.size, g.cu - reach / g.kx, g.cu + reach / g.kx, g.cv - reach / g.ky, g.cv + reach / g.ky
+    )
     if box is None:
         return
     u0, v0, w, h = box
@@ -273,7 +292,7 @@ def _hole(img: F32, scene: Scene, view: View, focus_um: float) -> None:
     def layer(uu: F32, vv: F32) -> F32:
         return _hole_transmission(scene, g, _hole_fields(g, uu, vv), focus_um)
 
-    img[v0:v0 + h, u0:u0 + w] *= eval_box(layer, u0, v0, w, h, st)
+    img[v0 : v0 + h, u0 : u0 + w] *= eval_box(layer, u0, v0, w, h, st)
 
 
 def _tube(img: F32, scene: Scene, view: View, focus_um: float) -> None:
@@ -299,8 +318,7 @@ def _tube(img: F32, scene: Scene, view: View, focus_um: float) -> None:
     s0, s1 = -5 * float(sig(0.0)) / gl, tb.length_um + 5 * float(sig(tb.length_um)) / gl
     margin = tb.outer_radius_um / k
     for _ in range(2):  # widen the image by the blur reached at the ends of the visible part
-        a, b = clip_segment((ut, vt), step_px, (-margin, -margin),
-                             (w_img - 1 + margin, h_img - 1 + margin))
+        a, b = clip_segment((ut, vt), step_px, (-margin, -margin), (w_img - 1 + margin, h_img - 1 + margin))
         a, b = max(a, s0), min(b, s1)
         if a > b:
             return
@@ -316,16 +334,20 @@ def _tube(img: F32, scene: Scene, view: View, focus_um: float) -> None:
             sa = float(ss[ja - 1]) if ja > 0 else a
             sb = float(ss[jb + 1]) if jb + 1 < len(ss) else b
             reach = tb.outer_radius_um + 4.5 * float(np.max(sig(np.array([sa, sb]))))
-            corners = [(s * gl * hx - e * hy * reach, s * gl * hy + e * hx * reach)
-                       for s in (sa, sb) for e in (-1, 1)]
+            corners = [
+                (s * gl * hx - e * hy * reach, s * gl * hy + e * hx * reach)
+                for s in (sa, sb)
+                for e in (-1, 1)
+            ]
             us = [ut + x / kx for x, _ in corners]
             vs = [vt + y / ky for _, y in corners]
             box = clip_box(view.size, min(us), max(us), min(vs), max(vs))
             if box is None:
                 continue
 
-            def layer(uu: F32, vv: F32, level: int = level, sa: float = sa, sb: float = sb,
-                      reach: float = reach) -> F32:
+            def layer(
+                uu: F32, vv: F32, level: int = level, sa: float = sa, sb: float = sb, reach: float = reach
+            ) -> F32:
                 x, y = (uu - ut) * kx, (vv - vt) * ky
                 along, d = x * hx + y * hy, y * hx - x * hy
                 s = along / gl
@@ -344,7 +366,7 @@ def _tube(img: F32, scene: Scene, view: View, focus_um: float) -> None:
                 return out
 
             u0, v0, w, h = box
-            img[v0:v0 + h, u0:u0 + w] *= eval_box(layer, u0, v0, w, h, 1 << level)
+            img[v0 : v0 + h, u0 : u0 + w] *= eval_box(layer, u0, v0, w, h, 1 << level)
 
 
 @lru_cache(maxsize=1)
@@ -358,22 +380,19 @@ def _normal_pair() -> F32:
     return out
 
 
-def _expose(img: F32, sensor: Sensor, rng: np.random.Generator
-            ) -> NDArray[np.uint8] | NDArray[np.uint16]:
+def _expose(img: F32, sensor: Sensor, rng: np.random.Generator) -> NDArray[np.uint8] | NDArray[np.uint16]:
     """Add shot and read noise to the expected signal (DN, modified in place) and quantise."""
     full = (1 << sensor.bit_depth) - 1
     if sensor.noise:  # the signal is >= 0: transmissions and background are
         e_per_dn = sensor.full_well_e / full
-        draw = rng.bit_generator.random_raw(img.size // 4 + 1).view(np.uint8)[:2 * img.size]
+        draw = rng.bit_generator.random_raw(img.size // 4 + 1).view(np.uint8)[: 2 * img.size]
         draw = draw.reshape(2, *img.shape)
-        noise = cast(F32, cv2.LUT(draw[0], _normal_pair(),
-                                  dst=scratch("noise", img.shape, np.float32)))
+        noise = cast(F32, cv2.LUT(draw[0], _normal_pair(), dst=scratch("noise", img.shape, np.float32)))
         sd = cast(F32, cv2.LUT(draw[1], _normal_pair(), dst=scratch("sd", img.shape, np.float32)))
         cv2.add(noise, sd, dst=noise)
         if sensor.bit_depth == 8:  # sigma(signal) from a table of the rounded signal
             rounded = cv2.convertScaleAbs(img, dst=scratch("u8", img.shape, np.uint8))
-            sd = cast(F32, cv2.LUT(rounded, _noise_sd(sensor.full_well_e, sensor.read_noise_e),
-                                   dst=sd))
+            sd = cast(F32, cv2.LUT(rounded, _noise_sd(sensor.full_well_e, sensor.read_noise_e), dst=sd))
         else:
             sd = np.sqrt(img / e_per_dn + (sensor.read_noise_e / e_per_dn) ** 2)
         noise *= sd

@@ -31,8 +31,23 @@ Field2D = Callable[[F32, F32], F32]
 """A layer as a function of pixel coordinates ``u`` (shape ``(1, w)``) and ``v`` (``(h, 1)``)."""
 
 __all__ = [
-    "Hole", "Optics", "Scene", "Sensor", "Sphere", "Tube", "View", "clip_box", "clip_segment",
-    "ellipse_nearest", "eval_box", "line", "phi", "project", "scratch", "stride", "trim_inside",
+    "Hole",
+    "Optics",
+    "Scene",
+    "Sensor",
+    "Sphere",
+    "Tube",
+    "View",
+    "clip_box",
+    "clip_segment",
+    "ellipse_nearest",
+    "eval_box",
+    "line",
+    "phi",
+    "project",
+    "scratch",
+    "stride",
+    "trim_inside",
 ]
 
 
@@ -62,8 +77,7 @@ class Optics:
 
     def magnification(self, z_um: float) -> float:
         """``D/(D + z)``; 1 when orthographic."""
-        return 1.0 if math.isinf(self.perspective_um) else self.perspective_um / (
-            self.perspective_um + z_um)
+        return 1.0 if math.isinf(self.perspective_um) else self.perspective_um / (self.perspective_um + z_um)
 
     def sigma_um(self, dz_um: NDArray[np.floating] | float, pix_var: float) -> NDArray[np.floating]:
         """Gaussian blur sigma (um) of a point ``dz_um`` from the focal plane."""
@@ -148,8 +162,11 @@ def project(view: View, optics: Optics, p_um: Vec3) -> tuple[float, float, float
     d = (p_um[0] - view.origin[0], p_um[1] - view.origin[1], p_um[2] - view.origin[2])
     z = _dot(view.a, d)
     m = optics.magnification(z)
-    return (view.principal[0] + m * _dot(view.n, d) / view.scale[0],
-            view.principal[1] + m * _dot(view.o, d) / view.scale[1], z)
+    return (
+        view.principal[0] + m * _dot(view.n, d) / view.scale[0],
+        view.principal[1] + m * _dot(view.o, d) / view.scale[1],
+        z,
+    )
 
 
 def phi(x: FA) -> FA:
@@ -159,13 +176,17 @@ def phi(x: FA) -> FA:
     if x.ndim == 2 and x.dtype == np.float32 and x.size >= 1024:
         pos = x * np.float32(_PHI_SCALE)
         pos += np.float32(-_PHI_LO * _PHI_SCALE)
-        looked = cv2.remap(_phi_table(), pos, np.zeros_like(pos), cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
+        looked = cv2.remap(
+            _phi_table(), pos, np.zeros_like(pos), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
         return cast(FA, looked)
     z = np.abs(x) * 0.7071067811865476
     t = 1.0 / (1.0 + 0.3275911 * z)
-    tail = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (
-        -1.453152027 + t * 1.061405429)))) * np.exp(-z * z)
+    tail = (
+        t
+        * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+        * np.exp(-z * z)
+    )
     out: FA = np.where(x >= 0, 1.0 - 0.5 * tail, 0.5 * tail)
     return out
 
@@ -206,17 +227,16 @@ def eval_box(fn: Field2D, u0: int, v0: int, w: int, h: int, st: int) -> F32:
     vv = (v0 - st + (st - 1) / 2 + st * np.arange(nh, dtype=np.float32))[:, None]
     coarse = np.ascontiguousarray(np.broadcast_to(fn(uu, vv), (nh, nw)), dtype=np.float32)
     up = cast(F32, cv2.resize(coarse, (nw * st, nh * st), interpolation=cv2.INTER_LINEAR))
-    return up[st:st + h, st:st + w]
+    return up[st : st + h, st : st + w]
 
 
-def clip_box(size: tuple[int, int], u_lo: float, u_hi: float, v_lo: float,
-              v_hi: float) -> tuple[int, int, int, int] | None:
+def clip_box(
+    size: tuple[int, int], u_lo: float, u_hi: float, v_lo: float, v_hi: float
+) -> tuple[int, int, int, int] | None:
     """Integer box ``(u0, v0, w, h)`` covering ``[u_lo, u_hi] x [v_lo, v_hi]`` inside the image."""
     u0, v0 = max(0, math.floor(u_lo)), max(0, math.floor(v_lo))
     u1, v1 = min(size[0], math.ceil(u_hi) + 1), min(size[1], math.ceil(v_hi) + 1)
     return (u0, v0, u1 - u0, v1 - v0) if u1 > u0 and v1 > v0 else None
-
-
 
 
 def ellipse_nearest(x: FA, y: FA, a: float, b: float) -> tuple[FA, FA, FA]:
@@ -244,8 +264,9 @@ def ellipse_nearest(x: FA, y: FA, a: float, b: float) -> tuple[FA, FA, FA]:
     return qx, qy, signed
 
 
-def clip_segment(p: tuple[float, float], d: tuple[float, float], lo: tuple[float, float],
-                  hi: tuple[float, float]) -> tuple[float, float]:
+def clip_segment(
+    p: tuple[float, float], d: tuple[float, float], lo: tuple[float, float], hi: tuple[float, float]
+) -> tuple[float, float]:
     """Parameter range ``[t0, t1]`` where ``p + t d`` lies in the box ``[lo, hi]`` (Liang-Barsky);
     empty when ``t0 > t1``."""
     t0, t1 = -math.inf, math.inf
@@ -259,18 +280,21 @@ def clip_segment(p: tuple[float, float], d: tuple[float, float], lo: tuple[float
     return t0, t1
 
 
-def trim_inside(box: tuple[int, int, int, int], cu: float, cv: float, rx: float,
-                 ry: float) -> tuple[int, int, int, int]:
+def trim_inside(
+    box: tuple[int, int, int, int], cu: float, cv: float, rx: float, ry: float
+) -> tuple[int, int, int, int]:
     """Drop the rows, then the columns, at the box's ends that lie wholly inside an ellipse
     (a segment is inside a convex set when both its ends are)."""
     u0, v0, w, h = box
     if rx <= 0 or ry <= 0:
         return box
 
-    def kept(u: NDArray[np.floating], v: NDArray[np.floating], u_: NDArray[np.floating],
-             v_: NDArray[np.floating]) -> tuple[int, int]:
+    def kept(
+        u: NDArray[np.floating], v: NDArray[np.floating], u_: NDArray[np.floating], v_: NDArray[np.floating]
+    ) -> tuple[int, int]:
         inner = (((u - cu) / rx) ** 2 + ((v - cv) / ry) ** 2 < 1.0) & (
-            ((u_ - cu) / rx) ** 2 + ((v_ - cv) / ry) ** 2 < 1.0)
+            ((u_ - cu) / rx) ** 2 + ((v_ - cv) / ry) ** 2 < 1.0
+        )
         idx = np.flatnonzero(~inner)
         return (0, len(u)) if idx.size == 0 else (int(idx[0]), int(idx[-1] - idx[0] + 1))
 
@@ -288,7 +312,8 @@ _WORKSPACE = threading.local()
 def scratch(name: str, shape: tuple[int, ...], dtype: type[np.generic]) -> NDArray[Any]:
     """A per-thread work buffer reused between frames (fresh pages cost more than the maths)."""
     store: dict[tuple[str, tuple[int, ...], str], NDArray[Any]] = _WORKSPACE.__dict__.setdefault(
-        "buffers", {})
+        "buffers", {}
+    )
     key = (name, shape, np.dtype(dtype).str)
     if key not in store:
         store[key] = np.empty(shape, dtype)

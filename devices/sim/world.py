@@ -68,8 +68,9 @@ class World:
         self.params, self.name = params, name
         opt = params.optics
         na, lam = opt.numerical_aperture, opt.wavelength_um
-        self.optics = Optics(0.21 * lam / na, na / (2 * math.sqrt(1 - na * na)),
-                             opt.perspective_distance_um or math.inf)
+        self.optics = Optics(
+            0.21 * lam / na, na / (2 * math.sqrt(1 - na * na)), opt.perspective_distance_um or math.inf
+        )
         self.depth_of_field_um = lam / (2 * na * na)
         pl = params.platform
         self._angles: tuple[float, float] = pl.initial_deg
@@ -84,18 +85,35 @@ class World:
         self._tip = self._checked_tip(tip, "initialise")
         self.views = {c: self._make_view(c, cam) for c, cam in params.cameras.items()}
         self.focus_limits = {c: cam.focus_limits_um for c, cam in params.cameras.items()}
-        self._focus = {c: cam.equator_focus_um if cam.focus_initial_um is None
-                       else cam.focus_initial_um for c, cam in params.cameras.items()}
+        self._focus = {
+            c: cam.equator_focus_um if cam.focus_initial_um is None else cam.focus_initial_um
+            for c, cam in params.cameras.items()
+        }
         for c, f in self._focus.items():
             if _outside(f, self.focus_limits[c]):
-                raise LimitError(name, "initialise", None, f"camera {c!r}: initial focus {f} um "
-                                 f"is outside the focus limits {self.focus_limits[c]} um")
+                raise LimitError(
+                    name,
+                    "initialise",
+                    None,
+                    f"camera {c!r}: initial focus {f} um "
+                    f"is outside the focus limits {self.focus_limits[c]} um",
+                )
         self._frames = dict.fromkeys(params.cameras, 0)
         s = params.sensor
-        self._sensors = {c: Sensor(s.bit_depth, s.background_level, s.full_well_e,
-                                   s.read_noise_e, s.noise, s.gradient, s.vignetting,
-                                   s.dust_specks, params.seed * 7919 + zlib.crc32(c.encode()))
-                         for c in params.cameras}
+        self._sensors = {
+            c: Sensor(
+                s.bit_depth,
+                s.background_level,
+                s.full_well_e,
+                s.read_noise_e,
+                s.noise,
+                s.gradient,
+                s.vignetting,
+                s.dust_specks,
+                params.seed * 7919 + zlib.crc32(c.encode()),
+            )
+            for c in params.cameras
+        }
 
     # ------------------------------------------------------------------ geometry
     def rotation(self) -> NDArray[np.float64]:
@@ -145,16 +163,35 @@ class World:
         edge, inner = sp.edge_transmission, sp.interior_transmission
         mid = (edge + inner) / 2
         e = sp.shell_thickness_um
-        steps = ((0.0, edge - 1.0), (-sp.edge_band_um, mid - edge),
-                 (-2 * sp.edge_band_um, inner - mid), (-e + 0.5, -0.2 * inner),
-                 (-e - 0.5, 0.2 * inner))
+        steps = (
+            (0.0, edge - 1.0),
+            (-sp.edge_band_um, mid - edge),
+            (-2 * sp.edge_band_um, inner - mid),
+            (-e + 0.5, -0.2 * inner),
+            (-e - 0.5, 0.2 * inner),
+        )
         sphere = Sphere(_vec(self.sphere_centre_um()), sp.radius_um, steps)
-        hole = Hole(_vec(self.hole_centre_um()), _vec(self.hole_vector()), ho.diameter_um / 2,
-                    ho.depth_um, ho.rim_width_um, ho.rim_contrast, ho.bottom_contrast,
-                    ho.wall_contrast, ho.interior_gain)
+        hole = Hole(
+            _vec(self.hole_centre_um()),
+            _vec(self.hole_vector()),
+            ho.diameter_um / 2,
+            ho.depth_um,
+            ho.rim_width_um,
+            ho.rim_contrast,
+            ho.bottom_contrast,
+            ho.wall_contrast,
+            ho.interior_gain,
+        )
         r_out = tb.outer_diameter_um / 2
-        tube = Tube(self._tip, tb.vector, r_out, r_out - tb.wall_thickness_um, tb.length_um,
-                    tb.wall_transmission, tb.lumen_transmission)
+        tube = Tube(
+            self._tip,
+            tb.vector,
+            r_out,
+            r_out - tb.wall_thickness_um,
+            tb.length_um,
+            tb.wall_transmission,
+            tb.lumen_transmission,
+        )
         return Scene(sphere, hole, tube, self.optics)
 
     # ------------------------------------------------------------------ cameras
@@ -164,8 +201,7 @@ class World:
         self._frames[camera] = k + 1
         seq = np.random.SeedSequence([self.params.seed, zlib.crc32(camera.encode()), k])
         rng = np.random.Generator(np.random.SFC64(seq))
-        return render(self.scene(), self.views[camera], self._sensors[camera],
-                      self._focus[camera], rng)
+        return render(self.scene(), self.views[camera], self._sensors[camera], self._focus[camera], rng)
 
     def frame_count(self, camera: str) -> int:
         """How many frames ``camera`` has grabbed (the next frame's sequence number)."""
@@ -180,9 +216,12 @@ class World:
         """Move ``camera``'s focus stage; :class:`LimitError` outside its limits."""
         lim = self.focus_limits[camera]
         if _outside(position_um, lim):
-            raise LimitError(who, f"move_to({position_um})", None,
-                             f"{position_um} um is outside the focus limits {lim} um; "
-                             "nothing was moved")
+            raise LimitError(
+                who,
+                f"move_to({position_um})",
+                None,
+                f"{position_um} um is outside the focus limits {lim} um; nothing was moved",
+            )
         self._focus[camera] = float(position_um)
 
     def manipulator_um(self) -> Vec3:
@@ -197,9 +236,12 @@ class World:
     def _checked_tip(self, target: Vec3, command: str, who: str | None = None) -> Vec3:
         for axis, value, lim in zip("xyz", target, self.manipulator_limits(), strict=True):
             if _outside(value, lim):
-                raise LimitError(who or self.name, command, None,
-                                 f"{axis} = {value} um is outside the travel limits {lim} um; "
-                                 "nothing was moved")
+                raise LimitError(
+                    who or self.name,
+                    command,
+                    None,
+                    f"{axis} = {value} um is outside the travel limits {lim} um; nothing was moved",
+                )
         res = self.params.manipulator.resolution_um
         return _vec(tuple(round(v / res) * res for v in target))
 
@@ -219,9 +261,12 @@ class World:
         """Turn the platform to absolute ``(theta_x, theta_y)`` deg."""
         for axis, value, lim in zip("xy", angles_deg, self.platform_limits(), strict=True):
             if _outside(value, lim):
-                raise LimitError(who, f"rotate_to({tuple(angles_deg)})", None,
-                                 f"theta_{axis} = {value} deg is outside the limits {lim} deg; "
-                                 "nothing was moved")
+                raise LimitError(
+                    who,
+                    f"rotate_to({tuple(angles_deg)})",
+                    None,
+                    f"theta_{axis} = {value} deg is outside the limits {lim} deg; nothing was moved",
+                )
         self._angles = (float(angles_deg[0]), float(angles_deg[1]))
 
     # ------------------------------------------------------------------ truth
@@ -240,25 +285,37 @@ class World:
             cams[c] = {
                 "sphere_centre_px": [su, sv],
                 "sphere_radius_px": [radius * m / view.scale[0], radius * m / view.scale[1]],
-                "hole_centre_px": [hu, hv], "tube_tip_px": [tu, tv],
-                "focus_um": self._focus[c], "focus_equator_um": sz, "focus_hole_um": hz,
-                "focus_tube_tip_um": tz, "rotation": rot.tolist(),
-                "scale_um_per_px": list(view.scale), "image_size_px": list(view.size),
-                "principal_point_px": list(view.principal), "origin_um": list(view.origin),
+                "hole_centre_px": [hu, hv],
+                "tube_tip_px": [tu, tv],
+                "focus_um": self._focus[c],
+                "focus_equator_um": sz,
+                "focus_hole_um": hz,
+                "focus_tube_tip_um": tz,
+                "rotation": rot.tolist(),
+                "scale_um_per_px": list(view.scale),
+                "image_size_px": list(view.size),
+                "principal_point_px": list(view.principal),
+                "origin_um": list(view.origin),
                 "frames": self._frames[c],
             }
         return {
-            "simulated": True, "seed": self.params.seed,
-            "hole_vector_initial": list(self._h_initial), "hole_vector_final": h.tolist(),
+            "simulated": True,
+            "seed": self.params.seed,
+            "hole_vector_initial": list(self._h_initial),
+            "hole_vector_final": h.tolist(),
             "tube_vector": t.tolist(),
-            "hole_tube_angle_deg": math.degrees(math.atan2(float(np.linalg.norm(np.cross(h, t))),
-                                                           float(h @ t))),
-            "sphere_centre_um": centre.tolist(), "sphere_radius_um": radius,
-            "hole_centre_um": hole_c.tolist(), "hole_diameter_um": self.params.hole.diameter_um,
+            "hole_tube_angle_deg": math.degrees(
+                math.atan2(float(np.linalg.norm(np.cross(h, t))), float(h @ t))
+            ),
+            "sphere_centre_um": centre.tolist(),
+            "sphere_radius_um": radius,
+            "hole_centre_um": hole_c.tolist(),
+            "hole_diameter_um": self.params.hole.diameter_um,
             "tube_tip_um": list(self._tip),
             "tube_outer_diameter_um": self.params.tube.outer_diameter_um,
             "platform_angles_deg": list(self._angles),
             "platform_stacking": self.params.platform.stacking,
             "manipulator_position_um": list(self._tip),
-            "depth_of_field_um": self.depth_of_field_um, "cameras": cams,
+            "depth_of_field_um": self.depth_of_field_um,
+            "cameras": cams,
         }

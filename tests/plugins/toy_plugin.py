@@ -113,6 +113,7 @@ class ToyHardware:
 
 # ------------------------------------------------------------------ steps
 
+
 class AddParams(_M):
     a: float = Field(description="First term.")
     b: float = Field(0.0, description="Second term.")
@@ -156,8 +157,11 @@ def move(ctx: StepContext, params: MoveParams) -> MoveOutputs:
 
 
 class FailParams(_M):
-    how: str = Field("measurement", pattern="^(measurement|crash|sleep|wrong_outputs)$",
-                     description="measurement error, crash (ZeroDivisionError), sleep (real time) or wrong outputs.")
+    how: str = Field(
+        "measurement",
+        pattern="^(measurement|crash|sleep|wrong_outputs)$",
+        description="measurement error, crash (ZeroDivisionError), sleep (real time) or wrong outputs.",
+    )
     seconds: float = Field(5.0, description="For 'sleep': how long to sleep.")
 
 

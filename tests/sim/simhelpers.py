@@ -54,10 +54,10 @@ def build_rig(bench: dict[str, Any] | None = None, **device_params: dict[str, An
         return dev
 
     b = make(SimBench, "bench", **(bench or {}))
-    cams = {c: make(SimCamera, f"cam_{c}", camera=c, **device_params.get("camera", {}))
-            for c in ("L", "R")}
-    focus = {c: make(SimFocusStage, f"focus_{c}", camera=c, **device_params.get("focus", {}))
-             for c in ("L", "R")}
+    cams = {c: make(SimCamera, f"cam_{c}", camera=c, **device_params.get("camera", {})) for c in ("L", "R")}
+    focus = {
+        c: make(SimFocusStage, f"focus_{c}", camera=c, **device_params.get("focus", {})) for c in ("L", "R")
+    }
     man = make(SimManipulator, "manipulator", **device_params.get("manipulator", {}))
     plat = make(SimPlatform, "platform", **device_params.get("platform", {}))
     return Rig(b, cams, focus, man, plat, clock, devices)
@@ -65,8 +65,7 @@ def build_rig(bench: dict[str, Any] | None = None, **device_params: dict[str, An
 
 QUIET = {"sensor": {"noise": False, "bit_depth": 16}}
 """Bench parameters for noise-free, finely quantised frames."""
-PLAIN_HOLE = {"rim_contrast": 0.55, "bottom_contrast": 0.0, "wall_contrast": 0.0,
-              "interior_gain": 0.0}
+PLAIN_HOLE = {"rim_contrast": 0.55, "bottom_contrast": 0.0, "wall_contrast": 0.0, "interior_gain": 0.0}
 """Hole parameters leaving only the rim line."""
 
 
@@ -74,9 +73,31 @@ def erfc_nr(x: np.ndarray) -> np.ndarray:
     """Complementary error function (Numerical Recipes erfcc, relative error < 1.2e-7)."""
     z = np.abs(x)
     t = 1.0 / (1.0 + 0.5 * z)
-    ans = t * np.exp(-z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (
-        0.09678418 + t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (
-            1.48851587 + t * (-0.82215223 + t * 0.17087277)))))))))
+    ans = t * np.exp(
+        -z * z
+        - 1.26551223
+        + t
+        * (
+            1.00002368
+            + t
+            * (
+                0.37409196
+                + t
+                * (
+                    0.09678418
+                    + t
+                    * (
+                        -0.18628806
+                        + t
+                        * (
+                            0.27886807
+                            + t * (-1.13520398 + t * (1.48851587 + t * (-0.82215223 + t * 0.17087277)))
+                        )
+                    )
+                )
+            )
+        )
+    )
     return np.where(x >= 0, ans, 2.0 - ans)
 
 

@@ -26,13 +26,16 @@ from microalign.engine.errors import DeviceFault, LimitError
 from microalign.engine.protocols import Camera, FocusStage, GroundTruth, Manipulator, Platform
 from microalign.engine.registry import Registry, device_refs
 
-KINDS = [(SimCamera, Camera), (SimFocusStage, FocusStage), (SimManipulator, Manipulator),
-         (SimPlatform, Platform)]
+KINDS = [
+    (SimCamera, Camera),
+    (SimFocusStage, FocusStage),
+    (SimManipulator, Manipulator),
+    (SimPlatform, Platform),
+]
 
 
 @pytest.mark.parametrize(("cls", "proto"), KINDS)
-def test_devices_satisfy_their_protocols_and_hold_no_truth(cls: type, proto: type,
-                                                           rig: Rig) -> None:
+def test_devices_satisfy_their_protocols_and_hold_no_truth(cls: type, proto: type, rig: Rig) -> None:
     assert cls.device_type.provides(proto)
     assert cls.device_type.simulated
     assert not cls.device_type.provides(GroundTruth)
@@ -43,8 +46,12 @@ def test_devices_satisfy_their_protocols_and_hold_no_truth(cls: type, proto: typ
     # nothing public leads to an object that knows the truth
     seen: list[object] = [dev]
     for _ in range(3):
-        seen = [getattr(o, a) for o in seen for a in dir(o) if not a.startswith("_")
-                and not callable(getattr(o, a))]
+        seen = [
+            getattr(o, a)
+            for o in seen
+            for a in dir(o)
+            if not a.startswith("_") and not callable(getattr(o, a))
+        ]
         assert not any(isinstance(o, GroundTruth) for o in seen)
     assert [name for name, _ in device_refs(cls.device_type.params)] == ["bench"]
 
@@ -53,8 +60,13 @@ def test_bench_is_the_ground_truth_and_registers_all_types() -> None:
     assert SimBench.device_type.provides(GroundTruth)
     registry = Registry()
     sim_plugins.microalign_register_devices(registry.register_device)
-    assert sorted(registry.devices) == ["sim.bench", "sim.camera", "sim.focus_stage",
-                                        "sim.manipulator", "sim.platform"]
+    assert sorted(registry.devices) == [
+        "sim.bench",
+        "sim.camera",
+        "sim.focus_stage",
+        "sim.manipulator",
+        "sim.platform",
+    ]
 
 
 def test_truth_is_json_with_unit_vectors(rig: Rig) -> None:
@@ -63,15 +75,25 @@ def test_truth_is_json_with_unit_vectors(rig: Rig) -> None:
         assert math.isclose(np.linalg.norm(truth[key]), 1.0, abs_tol=1e-12)
     assert truth["hole_tube_angle_deg"] == pytest.approx(7.555, abs=0.001)  # METHOD.md
     for cam in truth["cameras"].values():
-        for key in ("sphere_centre_px", "hole_centre_px", "tube_tip_px", "focus_equator_um",
-                    "focus_hole_um", "focus_tube_tip_um", "rotation", "scale_um_per_px"):
+        for key in (
+            "sphere_centre_px",
+            "hole_centre_px",
+            "tube_tip_px",
+            "focus_equator_um",
+            "focus_hole_um",
+            "focus_tube_tip_um",
+            "rotation",
+            "scale_um_per_px",
+        ):
             assert key in cam
     assert truth["depth_of_field_um"] == pytest.approx(3.5, abs=0.05)
 
 
 def test_default_calibration_is_the_polar_factor_of_the_corrected_paper_matrices(rig: Rig) -> None:
-    printed = {"L": [[-0.999, 0.012, -0.054], [-0.051, -0.514, 0.856], [-0.019, 0.858, 0.514]],
-               "R": [[0.031, 0.482, -0.876], [-0.999, 0.010, -0.033], [0.012, 0.876, 0.482]]}
+    printed = {
+        "L": [[-0.999, 0.012, -0.054], [-0.051, -0.514, 0.856], [-0.019, 0.858, 0.514]],
+        "R": [[0.031, 0.482, -0.876], [-0.999, 0.010, -0.033], [0.012, 0.876, 0.482]],
+    }
     scales = {"L": [0.310, 0.313], "R": [0.310, 0.311]}
     for name, cam in rig.truth()["cameras"].items():
         r = np.asarray(cam["rotation"])
@@ -83,10 +105,14 @@ def test_default_calibration_is_the_polar_factor_of_the_corrected_paper_matrices
 
 def test_moves_outside_limits_are_refused_before_moving(rig: Rig) -> None:
     before = json.dumps(rig.truth())
-    bad = [(rig.focus["L"].move_to, 6000.0), (rig.focus["R"].move_to, float("nan")),
-           (rig.manipulator.move_to, (0.0, 0.0, 13000.0)),
-           (rig.manipulator.move_by, (-30000.0, 0.0, 0.0)),
-           (rig.platform.rotate_to, (0.0, 31.0)), (rig.platform.rotate_to, (-45.0, 0.0))]
+    bad = [
+        (rig.focus["L"].move_to, 6000.0),
+        (rig.focus["R"].move_to, float("nan")),
+        (rig.manipulator.move_to, (0.0, 0.0, 13000.0)),
+        (rig.manipulator.move_by, (-30000.0, 0.0, 0.0)),
+        (rig.platform.rotate_to, (0.0, 31.0)),
+        (rig.platform.rotate_to, (-45.0, 0.0)),
+    ]
     for move, target in bad:
         with pytest.raises(LimitError, match="nothing was moved") as err:
             move(target)
@@ -105,15 +131,18 @@ def test_limits_are_reported(rig: Rig) -> None:
 def test_manipulator_rounds_to_its_resolution(rig: Rig) -> None:
     rig.manipulator.move_to((1.013, -2.0, 300.0))
     x, y, z = rig.manipulator.position_um()
-    assert x == pytest.approx(1.0, abs=1e-12) and (y, z) == (pytest.approx(-2.0),
-                                                             pytest.approx(300.0))
+    assert x == pytest.approx(1.0, abs=1e-12) and (y, z) == (pytest.approx(-2.0), pytest.approx(300.0))
     rig.manipulator.move_by((0.05, 0.0, 0.0))
     assert rig.manipulator.position_um()[0] == pytest.approx(1.04, abs=1e-12)
 
 
 def test_moves_take_time_on_the_injected_clock() -> None:
-    rig = build_rig(focus={"speed_um_per_s": 100.0}, manipulator={"speed_um_per_s": 50.0},
-                    platform={"speed_deg_per_s": 2.0}, camera={"frame_time_s": 0.01})
+    rig = build_rig(
+        focus={"speed_um_per_s": 100.0},
+        manipulator={"speed_um_per_s": 50.0},
+        platform={"speed_deg_per_s": 2.0},
+        camera={"frame_time_s": 0.01},
+    )
     t0 = rig.clock.monotonic()
     rig.focus["L"].move_to(rig.focus["L"].position_um() + 25.0)
     assert rig.clock.monotonic() - t0 == pytest.approx(0.25)
@@ -175,17 +204,28 @@ def test_vectors_are_normalised_and_zero_vectors_refused() -> None:
         BenchParams.model_validate({"tube": {"vector": [0, 0, 0]}})
 
 
-@pytest.mark.parametrize(("data", "message"), [
-    ({"sphere": {"radius": 3}}, "Extra inputs"),
-    ({"cameras": {"R": {"rotation": [[0.031, 0.0482, -0.876], [-0.999, 0.010, -0.033],
-                                      [0.012, 0.876, 0.482]]}}}, "column o has norm 0.877"),
-    ({"cameras": {"R": {"rotation": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}}}, "determinant"),
-    ({"cameras": {"top": {}}}, "give rotation and scale_um_per_px"),
-    ({"platform": {"initial_deg": [40, 0]}}, "outside its limits"),
-    ({"platform": {"limits_x_deg": [10, -10]}}, "low < high"),
-    ({"cameras": {"L": {"focus_initial_um": 9000}}}, "outside the focus limits"),
-    ({"optics": {"numerical_aperture": float("inf")}}, "finite"),
-])
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"sphere": {"radius": 3}}, "Extra inputs"),
+        (
+            {
+                "cameras": {
+                    "R": {
+                        "rotation": [[0.031, 0.0482, -0.876], [-0.999, 0.010, -0.033], [0.012, 0.876, 0.482]]
+                    }
+                }
+            },
+            "column o has norm 0.877",
+        ),
+        ({"cameras": {"R": {"rotation": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}}}, "determinant"),
+        ({"cameras": {"top": {}}}, "give rotation and scale_um_per_px"),
+        ({"platform": {"initial_deg": [40, 0]}}, "outside its limits"),
+        ({"platform": {"limits_x_deg": [10, -10]}}, "low < high"),
+        ({"cameras": {"L": {"focus_initial_um": 9000}}}, "outside the focus limits"),
+        ({"optics": {"numerical_aperture": float("inf")}}, "finite"),
+    ],
+)
 def test_bad_bench_params_are_refused_with_a_clear_message(data: dict, message: str) -> None:
     with pytest.raises(ValidationError, match=message):
         BenchParams.model_validate(data)
@@ -225,8 +265,10 @@ def test_loading_the_plugin_imports_no_opencv() -> None:
     import subprocess
     import sys
 
-    code = ("import sys, microalign.devices.sim.plugins as p; "
-            "print('cv2' in sys.modules, 'rerun' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout.split()
+    code = (
+        "import sys, microalign.devices.sim.plugins as p; print('cv2' in sys.modules, 'rerun' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()
     assert out == ["False", "False"]

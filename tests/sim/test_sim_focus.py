@@ -32,20 +32,21 @@ def test_silhouette_sharpness_peaks_at_the_sphere_centre_depth(camera: str) -> N
         return tenengrad(rig.grab_at(camera, f)[roi])
 
     peak = sweep_peak(measure, grid)
-    print(f"{camera}: silhouette sharpness peak {peak - focus0:+.4f} um from the sphere centre "
-          f"({(peak - focus0) / dof:+.4f} DOF)")
+    print(
+        f"{camera}: silhouette sharpness peak {peak - focus0:+.4f} um from the sphere centre "
+        f"({(peak - focus0) / dof:+.4f} DOF)"
+    )
     assert abs(peak - focus0) < 0.05 * dof
     assert measure(focus0) > 2 * measure(focus0 + 3 * dof)
 
 
-NO_HOLE = {"rim_contrast": 0.0, "bottom_contrast": 0.0, "wall_contrast": 0.0,
-           "interior_gain": 0.0}
+NO_HOLE = {"rim_contrast": 0.0, "bottom_contrast": 0.0, "wall_contrast": 0.0, "interior_gain": 0.0}
 
 
-@pytest.mark.parametrize(("camera", "hole", "tol_um"),
-                         [("L", PLAIN_HOLE, 0.1), ("R", PLAIN_HOLE, 0.1), ("L", {}, 1.0)])
-def test_hole_sharpness_is_centred_on_the_hole_centre_depth(camera: str, hole: dict,
-                                                            tol_um: float) -> None:
+@pytest.mark.parametrize(
+    ("camera", "hole", "tol_um"), [("L", PLAIN_HOLE, 0.1), ("R", PLAIN_HOLE, 0.1), ("L", {}, 1.0)]
+)
+def test_hole_sharpness_is_centred_on_the_hole_centre_depth(camera: str, hole: dict, tol_um: float) -> None:
     """The rim spans +-r sin(theta) of depth, so the hole's own sharpness (its frame divided by
     the same frame without the hole, so that the blurred silhouette nearby does not count) has
     two lobes, one per end of the rim's minor axis; their midpoint is the rim centre's depth.
@@ -57,20 +58,28 @@ def test_hole_sharpness_is_centred_on_the_hole_centre_depth(camera: str, hole: d
     roi = (slice(hv - 60, hv + 60), slice(hu - 60, hu + 60))
     focus0 = cam["focus_hole_um"]
     grid = focus0 + 0.37 + np.arange(-15, 15) * 1.0
-    vals = np.array([tenengrad(1000.0 * (rig.grab_at(camera, f)[roi]
-                                         / bare.grab_at(camera, f)[roi].astype(float)))
-                     for f in grid])
+    vals = np.array(
+        [
+            tenengrad(1000.0 * (rig.grab_at(camera, f)[roi] / bare.grab_at(camera, f)[roi].astype(float)))
+            for f in grid
+        ]
+    )
     lobes = []
     for side in (grid < focus0, grid > focus0):
         i = np.flatnonzero(side)[np.argmax(vals[side])]
         near = slice(max(i - 2, 0), i + 3)
         lobes.append(parabola_peak(grid[near], np.log(vals[near])))
-    half_span = truth["hole_diameter_um"] / 2 * math.sin(math.acos(
-        np.asarray(cam["rotation"])[:, 2] @ np.asarray(truth["hole_vector_final"])))
+    half_span = (
+        truth["hole_diameter_um"]
+        / 2
+        * math.sin(math.acos(np.asarray(cam["rotation"])[:, 2] @ np.asarray(truth["hole_vector_final"])))
+    )
     mid = (lobes[0] + lobes[1]) / 2
-    print(f"{camera} {'plain' if hole else 'default'} hole: sharpness lobes at "
-          f"{lobes[0] - focus0:+.2f} and {lobes[1] - focus0:+.2f} um (rim spans +-{half_span:.2f}),"
-          f" midpoint {mid - focus0:+.4f} um from the rim centre's depth")
+    print(
+        f"{camera} {'plain' if hole else 'default'} hole: sharpness lobes at "
+        f"{lobes[0] - focus0:+.2f} and {lobes[1] - focus0:+.2f} um (rim spans +-{half_span:.2f}),"
+        f" midpoint {mid - focus0:+.4f} um from the rim centre's depth"
+    )
     assert abs(mid - focus0) < tol_um
     assert 0.4 * half_span < (lobes[1] - lobes[0]) / 2 < 1.2 * half_span
 
@@ -89,14 +98,16 @@ def test_tube_sharp_stretch_is_where_the_focal_plane_cuts_the_axis(offset_um: fl
     v_pred = tv + s * float(r[:, 1] @ t) / cam["scale_um_per_px"][1]
     u_pred = tu + s * float(r[:, 0] @ t) / cam["scale_um_per_px"][0]
     rows = np.arange(int(v_pred) - 60, int(v_pred) + 60)
-    band = img[rows][:, int(u_pred) - 45:int(u_pred) + 45]
+    band = img[rows][:, int(u_pred) - 45 : int(u_pred) + 45]
     energy = (np.diff(band, axis=1) ** 2).sum(axis=1)
     best = np.argsort(energy)[-9:]
     v_peak = parabola_peak(rows[best].astype(float), np.log(energy[best]))
     sharp = rows[energy > 0.5 * energy.max()]
     stretch_um = (sharp.max() - sharp.min()) * cam["scale_um_per_px"][1] / float(r[:, 1] @ t)
-    print(f"tube at +{offset_um} um: sharpest row {v_peak - v_pred:+.2f} px from the prediction, "
-          f"half-max stretch {stretch_um:.1f} um of tube")
+    print(
+        f"tube at +{offset_um} um: sharpest row {v_peak - v_pred:+.2f} px from the prediction, "
+        f"half-max stretch {stretch_um:.1f} um of tube"
+    )
     assert abs(v_peak - v_pred) < 1.5
     assert 3 < stretch_um < 15
     assert math.isfinite(stretch_um)

@@ -18,8 +18,9 @@ from simhelpers import (
 )
 
 
-def silhouette_edges(img: np.ndarray, cam: dict, band_um: float, bin_deg: float = 2.0
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def silhouette_edges(
+    img: np.ndarray, cam: dict, band_um: float, bin_deg: float = 2.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sub-pixel silhouette edge points along radial profiles.
 
     Pixels within -3.5..+3 um of the projected circle (signed distance ``s``, um) are grouped in
@@ -29,7 +30,7 @@ def silhouette_edges(img: np.ndarray, cam: dict, band_um: float, bin_deg: float 
     and those offsets in px along the normal."""
     (cu, cv), (kx, ky) = cam["sphere_centre_px"], cam["scale_um_per_px"]
     radius = cam["sphere_radius_px"][0] * kx
-    vv, uu = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    vv, uu = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
     x, y = (uu - cu) * kx, (vv - cv) * ky
     s = np.hypot(x, y) - radius
     near = (s > -3.5) & (s < 3.0)
@@ -47,9 +48,15 @@ def silhouette_edges(img: np.ndarray, cam: dict, band_um: float, bin_deg: float 
             x1, x2 = (d - si) / sg, (d - band_um - si) / sg
             f1, f2, g1, g2 = ncdf(x1), ncdf(x2), npdf(x1), npdf(x2)
             model = lev * (1 - c1 * f1 + c2 * f2)
-            jac = np.column_stack([model / lev, -lev * f1, lev * f2,
-                                   lev * (-c1 * g1 + c2 * g2) / sg,
-                                   lev * (c1 * g1 * x1 - c2 * g2 * x2) / sg])
+            jac = np.column_stack(
+                [
+                    model / lev,
+                    -lev * f1,
+                    lev * f2,
+                    lev * (-c1 * g1 + c2 * g2) / sg,
+                    lev * (c1 * g1 * x1 - c2 * g2 * x2) / sg,
+                ]
+            )
             step, *_ = np.linalg.lstsq(jac, fi - model, rcond=None)
             p = p + step
             if abs(step[3]) < 1e-7:
@@ -84,8 +91,10 @@ def test_silhouette_edge_points_lie_on_projected_circle(camera: str) -> None:
     ang, d_um, d_px = silhouette_edges(img, cam, band_um=2.5)
     arc = math.degrees(ang.max() - ang.min())
     assert arc > 90, arc
-    print(f"{camera}: {len(ang)} bins over {arc:.0f} deg, edge bias {d_px.mean():+.4f} px, "
-          f"rms {d_px.std():.4f} px")
+    print(
+        f"{camera}: {len(ang)} bins over {arc:.0f} deg, edge bias {d_px.mean():+.4f} px, "
+        f"rms {d_px.std():.4f} px"
+    )
     assert abs(d_px.mean()) < 0.05
     assert d_px.std() < 0.1
     kx, ky = cam["scale_um_per_px"]
@@ -95,8 +104,13 @@ def test_silhouette_edge_points_lie_on_projected_circle(camera: str) -> None:
     assert math.hypot(cx / kx, cy / ky) < 0.1
 
 
-def rim_points(img: np.ndarray, centre_px: tuple[float, float], scale: tuple[float, float],
-               reach_um: float = 14.0, rays: int = 360) -> tuple[np.ndarray, np.ndarray]:
+def rim_points(
+    img: np.ndarray,
+    centre_px: tuple[float, float],
+    scale: tuple[float, float],
+    reach_um: float = 14.0,
+    rays: int = 360,
+) -> tuple[np.ndarray, np.ndarray]:
     """Points (um, relative to ``centre_px``) of the darkest line crossed by rays from
     ``centre_px``, sub-pixel by a parabola through the three samples around each minimum."""
     import cv2
@@ -114,11 +128,11 @@ def rim_points(img: np.ndarray, centre_px: tuple[float, float], scale: tuple[flo
     return tm * np.cos(th), tm * np.sin(th)
 
 
-@pytest.mark.parametrize(("camera", "quiet", "tol_px"),
-                         [("L", True, 0.05), ("R", True, 0.05), ("L", False, 0.15),
-                          ("R", False, 0.15)])
-def test_hole_rim_centre_is_the_projected_hole_centre(camera: str, quiet: bool,
-                                                      tol_px: float) -> None:
+@pytest.mark.parametrize(
+    ("camera", "quiet", "tol_px"),
+    [("L", True, 0.05), ("R", True, 0.05), ("L", False, 0.15), ("R", False, 0.15)],
+)
+def test_hole_rim_centre_is_the_projected_hole_centre(camera: str, quiet: bool, tol_px: float) -> None:
     """The rim line (bore, bottom edge and see-through drawn off) centres on the projection of
     the hole centre: noise-free and 16-bit, then with the default noise and 8 bits."""
     rig = build_rig({**(QUIET if quiet else {}), "hole": PLAIN_HOLE})
@@ -136,7 +150,6 @@ def test_hole_rim_centre_is_the_projected_hole_centre(camera: str, quiet: bool,
     assert math.hypot(*err) < tol_px
 
 
-
 def rot_x(deg: float) -> np.ndarray:
     c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
@@ -148,9 +161,9 @@ def rot_y(deg: float) -> np.ndarray:
 
 
 @pytest.mark.parametrize(("stacking", "angles"), [("Rx.Ry", (8.0, -6.0)), ("Ry.Rx", (-5.0, 12.0))])
-def test_platform_rotation_moves_the_hole_image_where_predicted(stacking: str,
-                                                                angles: tuple[float, float]
-                                                                ) -> None:
+def test_platform_rotation_moves_the_hole_image_where_predicted(
+    stacking: str, angles: tuple[float, float]
+) -> None:
     rig = build_rig({**QUIET, "hole": PLAIN_HOLE, "platform": {"stacking": stacking}})
     before = rig.truth()
     tx, ty = angles
@@ -175,8 +188,10 @@ def test_platform_rotation_moves_the_hole_image_where_predicted(stacking: str,
         cx, cy = fit_conic_centre(x, y)
         kx, ky = cam["scale_um_per_px"]
         err = math.hypot(start[0] + cx / kx - pu, start[1] + cy / ky - pv)
-        print(f"{stacking} {angles} {camera}: hole moved {math.hypot(pu - u0, pv - v0):.1f} px, "
-              f"located {err:.4f} px from the prediction")
+        print(
+            f"{stacking} {angles} {camera}: hole moved {math.hypot(pu - u0, pv - v0):.1f} px, "
+            f"located {err:.4f} px from the prediction"
+        )
         assert err < 0.06
 
 
@@ -272,13 +287,16 @@ def test_rotation_about_an_offset_centre_moves_the_silhouette_where_predicted() 
     assert abs(d_px.mean()) < 0.05
 
 
-@pytest.mark.parametrize("bench", [
-    {"hole": {"vector": [-0.054, 0.856, 0.514]}},            # the hole faces camera L's axis
-    {"hole": {"vector": [1.0, 0.0, 0.05]}},                  # the hole seen nearly edge-on
-    {"tube": {"vector": [-0.876, -0.033, 0.482]}},           # the tube end-on in camera R
-    {"tube": {"vector": [1.0, 0.0, 0.105]}},                 # the tube across the image
-    {"sensor": {"dust_specks": 50, "vignetting": 0.3}, "optics": {"perspective_distance_um": 1e4}},
-])
+@pytest.mark.parametrize(
+    "bench",
+    [
+        {"hole": {"vector": [-0.054, 0.856, 0.514]}},  # the hole faces camera L's axis
+        {"hole": {"vector": [1.0, 0.0, 0.05]}},  # the hole seen nearly edge-on
+        {"tube": {"vector": [-0.876, -0.033, 0.482]}},  # the tube end-on in camera R
+        {"tube": {"vector": [1.0, 0.0, 0.105]}},  # the tube across the image
+        {"sensor": {"dust_specks": 50, "vignetting": 0.3}, "optics": {"perspective_distance_um": 1e4}},
+    ],
+)
 def test_unusual_scenes_render(bench: dict) -> None:
     rig = build_rig(bench)
     truth = rig.truth()

@@ -22,8 +22,9 @@ def test_phi_matches_the_normal_cdf() -> None:
     assert phi(x.astype(np.float32)).dtype == np.float32
 
 
-@pytest.mark.parametrize(("a", "b", "tol"), [(32.0, 19.0, 1e-5), (10.0, 10.0, 1e-5),
-                                             (10.0, 3.0, 3e-5), (10.0, 0.5, 3e-3)])
+@pytest.mark.parametrize(
+    ("a", "b", "tol"), [(32.0, 19.0, 1e-5), (10.0, 10.0, 1e-5), (10.0, 3.0, 3e-5), (10.0, 0.5, 3e-3)]
+)
 def test_ellipse_nearest_point_is_the_nearest(a: float, b: float, tol: float) -> None:
     rng = np.random.default_rng(1)
     x, y = rng.uniform(-2 * a, 2 * a, 3000), rng.uniform(-2 * a, 2 * a, 3000)
