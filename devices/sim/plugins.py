@@ -269,3 +269,13 @@ def microalign_register_devices(register: Callable[[Any], None]) -> None:
     """Register the sim.* device types."""
     for cls in (SimBench, SimCamera, SimFocusStage, SimManipulator, SimPlatform):
         register(cls)
+
+
+if TYPE_CHECKING:  # mypy proves the sim devices satisfy their Protocols structurally
+    from microalign.engine.protocols import Camera, FocusStage, GroundTruth, Manipulator, Platform
+
+    _camera: type[Camera] = SimCamera
+    _focus: type[FocusStage] = SimFocusStage
+    _manipulator: type[Manipulator] = SimManipulator
+    _platform: type[Platform] = SimPlatform
+    _truth: type[GroundTruth] = SimBench
