@@ -47,15 +47,19 @@ def data_path(data: Any, loc: tuple[Any, ...]) -> tuple[Path_, list[Any]]:
     return tuple(path), rest
 
 
-def path_name(path: Path_) -> str:
-    """``limits_um[1]`` for ``(..., "limits_um", 1)``: the last key and the indexes after it."""
+def path_name(path: Path_, *, whole: bool = False) -> str:
+    """``limits_um[1]`` for ``(..., "limits_um", 1)``: the last key and the indexes after it;
+    with ``whole=True`` the whole path, ``hole.vector`` for ``("hole", "vector")``."""
     if not path:
         return "value"
-    i = len(path)
-    while i > 0 and isinstance(path[i - 1], int):
+    i = 0 if whole else len(path)
+    while not whole and i > 0 and isinstance(path[i - 1], int):
         i -= 1
-    head = str(path[i - 1]) if i > 0 else ""
-    return head + "".join(f"[{p}]" for p in path[i:])
+    start = max(i - 1, 0) if not whole else 0
+    out = ""
+    for part in path[start:]:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
 
 
 def _short(value: Any) -> str:
@@ -67,6 +71,7 @@ _WORDS = (
     (re.compile(r" or instance of \w+"), ""),  # pydantic names our model classes: users never see them
     (re.compile(r"a valid (dictionary|object)|an object"), "a mapping"),
     (re.compile(r"a valid (list|array)"), "a list"),
+    (re.compile(r"^Value error, "), ""),  # a validator's own message needs no prefix
 )
 
 
@@ -128,7 +133,8 @@ def report_validation(
             _add(src, diag, full, f"{prefix}{_message(err)}", key=True)
         else:
             got = f" (got {_short(err.get('input'))})" if "input" in err and not _is_name_error(err) else ""
-            _add(src, diag, full, f"{prefix}{path_name(path)}: {_message(err)}{got}")
+            # inside a step's or device's parameters the whole path reads best (hole.vector)
+            _add(src, diag, full, f"{prefix}{path_name(path, whole=bool(what))}: {_message(err)}{got}")
 
 
 def _add(src: Located, diag: Diagnostics, path: Path_, message: str, *, key: bool = False) -> None:

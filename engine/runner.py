@@ -85,7 +85,12 @@ class Runner:
     # ------------------------------------------------------------------ entry point
     def run(self) -> RunResult:
         name = self.c.recipe.name
-        run_id, run_dir = new_run_dir(self.logs_dir, name, self.clock.wall())
+        try:
+            run_id, run_dir = new_run_dir(self.logs_dir, name, self.clock.wall())
+        except OSError as exc:
+            raise MicroalignError(
+                f"cannot create a run folder under {self.logs_dir}: {exc.strerror or exc}"
+            ) from None
         self.record = RunRecord(run_dir)
         specs = self.c.devices["fake" if self.dry_run else "real"]
         cameras = tuple(n for n, d in specs.items() if d.kind.provides(Camera))

@@ -128,3 +128,13 @@ def test_schema_checks_each_step_type_params() -> None:
     assert "toy.move" in rules and "message" in rules
     ref = rules["toy.move"]["properties"]["with"]["$ref"].rsplit("/", 1)[-1]
     assert set(schema["$defs"][ref]["required"]) == {"stage", "position_um"}
+
+
+def test_unwritable_logs_folder_is_a_clear_error(recipe, tmp_path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    res = run_cli("run", str(recipe), "--dry-run", "--no-rrd", "--logs", str(blocker / "logs"))
+    assert res.returncode == 1
+    assert (
+        res.stderr.strip() == f"error: cannot create a run folder under {blocker / 'logs'}: Not a directory"
+    )
