@@ -20,7 +20,7 @@ from pydantic import BaseModel, ValidationError
 from microalign.engine import expr
 from microalign.engine.compiled import Compiled, CompiledDevice, CompiledRepeat, CompiledStep, Mode
 from microalign.engine.diagnostics import Diagnostics
-from microalign.engine.located_errors import report_validation, validate_strict
+from microalign.engine.located_errors import model_keys, report_validation, validate_strict
 from microalign.engine.recipe import DeviceSpec, Recipe, RepeatItem, Step
 from microalign.engine.registry import DeviceType, Registry, device_refs
 from microalign.engine.salvage import Item, Placeholder, fields_of, model_at, salvage
@@ -36,13 +36,9 @@ REPEAT_OUTPUTS = SchemaNode(
 UNKNOWN = SchemaNode({})
 
 
-def _fields(model: type[BaseModel]) -> list[str]:
-    return [info.alias or name for name, info in model.model_fields.items()]
-
-
 def _top_level_fields(model: type[BaseModel]) -> Callable[[Path_], list[str] | None]:
     """The keys allowed at the top of a ``with:`` block (for "did you mean")."""
-    return lambda path: None if path else _fields(model)
+    return lambda path: None if path else model_keys(model)
 
 
 def _suggest(name: str, known: list[str]) -> str:

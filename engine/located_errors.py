@@ -14,7 +14,7 @@ from microalign.engine.diagnostics import Diagnostics
 from microalign.engine.recipe import IDENTIFIER
 from microalign.engine.source import Located, Path_
 
-__all__ = ["data_path", "path_name", "report_validation", "validate_strict"]
+__all__ = ["data_path", "model_keys", "path_name", "report_validation", "validate_strict"]
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -45,6 +45,11 @@ def data_path(data: Any, loc: tuple[Any, ...]) -> tuple[Path_, list[Any]]:
         else:
             rest.append(part)
     return tuple(path), rest
+
+
+def model_keys(model: type[BaseModel]) -> list[str]:
+    """The keys a model accepts, as a recipe writes them (aliases such as ``with``)."""
+    return [info.alias or name for name, info in model.model_fields.items()]
 
 
 def path_name(path: Path_, *, whole: bool = False) -> str:

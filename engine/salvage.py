@@ -13,7 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
-from microalign.engine.located_errors import validate_strict
+from microalign.engine.located_errors import model_keys, validate_strict
 from microalign.engine.recipe import DeviceFake, DeviceSpec, Recipe, Repeat, RepeatItem, Step, StepItem
 from microalign.engine.source import Path_
 
@@ -121,8 +121,4 @@ def model_at(data: Any, path: Path_) -> type[BaseModel] | None:
 
 
 def fields_of(model: type[BaseModel] | None) -> list[str] | None:
-    return _fields(model) if model is not None else None
-
-
-def _fields(model: type[BaseModel]) -> list[str]:
-    return [info.alias or name for name, info in model.model_fields.items()]
+    return model_keys(model) if model is not None else None
