@@ -102,6 +102,29 @@ def format_plugins(info: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+_RECIPE_MODELS = {"Recipe", "Step", "RepeatItem", "Repeat", "DeviceSpec", "DeviceFake"}
+_REFERENCE = {"type": "string", "pattern": r"\$\{", "description": "A ${...} reference or expression."}
+
+
+def _allow_references(schema: dict[str, Any]) -> None:
+    """Let every property (and list element) of a parameter model be a ``${...}`` string too, as
+    the checker allows; its type is checked when the recipe is validated, not by the editor."""
+    for key in ("properties",):
+        for name, prop in list(schema.get(key, {}).items()):
+            schema[key][name] = _or_reference(prop)
+
+
+def _or_reference(prop: dict[str, Any]) -> dict[str, Any]:
+    inner = dict(prop)
+    for key in ("items",):
+        if isinstance(inner.get(key), dict):
+            inner[key] = _or_reference(inner[key])
+    if isinstance(inner.get("prefixItems"), list):
+        inner["prefixItems"] = [_or_reference(p) for p in inner["prefixItems"]]
+    outer = {k: inner.pop(k) for k in ("description", "default", "title") if k in inner}
+    return {**outer, "anyOf": [inner, _REFERENCE]}
+
+
 def recipe_schema(registry: Registry) -> dict[str, Any]:
     """The JSON Schema of a recipe, with each step's and device's ``with:`` checked against its
     type's Params by ``if use == T then with: Params(T)``."""
@@ -111,6 +134,9 @@ def recipe_schema(registry: Registry) -> dict[str, Any]:
     models += [(s.params, "validation") for s in steps] + [(d.params, "validation") for d in devices]
     refs, schema = models_json_schema(models, title="microalign recipe")
     defs = schema["$defs"]
+    for name, definition in defs.items():
+        if name not in _RECIPE_MODELS:  # a parameter model: any value may be a ${...} instead
+            _allow_references(definition)
 
     def rules(kinds: list[Any]) -> list[dict[str, Any]]:
         return [
