@@ -121,7 +121,7 @@ def _or_reference(prop: dict[str, Any]) -> dict[str, Any]:
             inner[key] = _or_reference(inner[key])
     if isinstance(inner.get("prefixItems"), list):
         inner["prefixItems"] = [_or_reference(p) for p in inner["prefixItems"]]
-    outer = {k: inner.pop(k) for k in ("description", "default", "title") if k in inner}
+    outer: dict[str, Any] = {k: inner.pop(k) for k in ("description", "default", "title") if k in inner}
     return {**outer, "anyOf": [inner, _REFERENCE]}
 
 
