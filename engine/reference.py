@@ -109,16 +109,15 @@ _REFERENCE = {"type": "string", "pattern": r"\$\{", "description": "A ${...} ref
 def _allow_references(schema: dict[str, Any]) -> None:
     """Let every property (and list element) of a parameter model be a ``${...}`` string too, as
     the checker allows; its type is checked when the recipe is validated, not by the editor."""
-    for key in ("properties",):
-        for name, prop in list(schema.get(key, {}).items()):
-            schema[key][name] = _or_reference(prop)
+    props = schema.get("properties", {})
+    for name, prop in props.items():
+        props[name] = _or_reference(prop)
 
 
 def _or_reference(prop: dict[str, Any]) -> dict[str, Any]:
     inner = dict(prop)
-    for key in ("items",):
-        if isinstance(inner.get(key), dict):
-            inner[key] = _or_reference(inner[key])
+    if isinstance(inner.get("items"), dict):
+        inner["items"] = _or_reference(inner["items"])
     if isinstance(inner.get("prefixItems"), list):
         inner["prefixItems"] = [_or_reference(p) for p in inner["prefixItems"]]
     outer: dict[str, Any] = {k: inner.pop(k) for k in ("description", "default", "title") if k in inner}
