@@ -36,6 +36,15 @@ def test_entry_point_plugins_load_unless_autoload_is_off(entry_point_dir) -> Non
         "plugins", "--json", MICROALIGN_PLUGINS="", PYTHONPATH=path, MICROALIGN_DISABLE_PLUGIN_AUTOLOAD="1"
     )
     assert "toy.add" not in step_names(off) and "message" in step_names(off)
+    recipe = entry_point_dir / "r.yaml"
+    recipe.write_text(
+        "name: ep\nsteps:\n  - {id: s, use: toy.add, with: {a: 2, b: 3}}\noutputs: {sum: '${s.sum}'}\n"
+    )
+    args = ("run", str(recipe), "--dry-run", "--json", "--no-rrd", "--logs", str(entry_point_dir / "logs"))
+    used = run_cli(*args, MICROALIGN_PLUGINS="", PYTHONPATH=path)
+    assert used.returncode == 0 and used.json()["outputs"] == {"sum": 5.0}
+    refused = run_cli(*args, MICROALIGN_PLUGINS="", PYTHONPATH=path, MICROALIGN_DISABLE_PLUGIN_AUTOLOAD="1")
+    assert refused.returncode == 2 and "unknown step type 'toy.add'" in refused.stderr
 
 
 def test_builtins_are_ordinary_plugins() -> None:
