@@ -27,6 +27,11 @@ __all__ = ["BUILTIN_PLUGINS", "Plugins", "load_plugins"]
 
 BUILTIN_PLUGINS: tuple[str, ...] = (
     "microalign.plugins.steps.core",
+    "microalign.plugins.steps.focus",
+    "microalign.plugins.steps.select",
+    "microalign.plugins.steps.fit",
+    "microalign.plugins.steps.measure",
+    "microalign.plugins.steps.alignment",
     "microalign.plugins.recorder",
     "microalign.devices.sim.plugins",
 )

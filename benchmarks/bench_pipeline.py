@@ -1,0 +1,193 @@
+"""Accuracy and speed of the measurement pipeline on seeded scenes of the simulated bench.
+
+Scenes (the pipeline issue): hole and tube directions drawn uniformly within 15 deg of z, their
+initial misalignment between 3 and 10 deg, a noise seed each; scene k of a given master seed is
+always the same, so the worst case can be replayed with the seed and directions printed. Each
+scene runs ``recipes/align_tube_to_hole.yaml`` (recording off, so that the accuracy loop is not
+dominated by disk), and is judged against the bench's ground truth in ``summary.json``:
+
+- pose error: the angle between the measured and the true hole vector (first measurement) and
+  between the measured and the true tube vector;
+- ``align_residual_true_deg``: the true angle between hole and tube at the end of the run.
+
+``dryrun_align_s`` is one whole ``microalign run --dry-run`` of the recipe in a fresh process,
+recording included, wall time. Autofocus: the ``focus`` step's search from starts up to 100 um
+off the equator, frames taken and error in depths of field, on the bench's L camera.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+RECIPE = ROOT / "recipes" / "align_tube_to_hole.yaml"
+
+
+@dataclass(frozen=True)
+class Scene:
+    seed: int
+    hole: tuple[float, float, float]
+    tube: tuple[float, float, float]
+
+    def sets(self) -> list[str]:
+        return [
+            f"vars.seed={self.seed}",
+            "vars.hole_direction=[" + ",".join(f"{c:.6f}" for c in self.hole) + "]",
+            "vars.tube_direction=[" + ",".join(f"{c:.6f}" for c in self.tube) + "]",
+        ]
+
+
+def _angle(a: Any, b: Any) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)))
+
+
+def _cap(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    """A direction uniform on the cap within ``max_deg`` of +z."""
+    cos_max = math.cos(math.radians(max_deg))
+    z = rng.uniform(cos_max, 1.0)
+    phi = rng.uniform(0, 2 * math.pi)
+    r = math.sqrt(1 - z * z)
+    return np.array([r * math.cos(phi), r * math.sin(phi), z])
+
+
+def scenes(n: int = 20, master_seed: int = 2026) -> list[Scene]:
+    """``n`` scenes: hole and tube within 15 deg of z, 3-10 deg apart."""
+    rng = np.random.default_rng(master_seed)
+    out: list[Scene] = []
+    while len(out) < n:
+        hole, tube = _cap(rng, 15.0), _cap(rng, 15.0)
+        if 3.0 <= _angle(hole, tube) <= 10.0:
+            out.append(Scene(100 + len(out), tuple(hole.tolist()), tuple(tube.tolist())))  # type: ignore[arg-type]
+    return out
+
+
+def run_scene(scene: Scene, logs: Path, plugins: Any = None) -> dict[str, Any]:
+    """Run the alignment recipe on one scene (recording off); the figures judged on truth."""
+    from microalign.engine.load import load_recipe
+    from microalign.engine.observe import Observers
+    from microalign.engine.plugins import load_plugins
+    from microalign.engine.run import RecordingOptions
+    from microalign.engine.runner import Runner
+
+    plugins = plugins or load_plugins()
+    compiled = load_recipe(RECIPE, plugins.registry, scene.sets())
+    t0 = time.perf_counter()
+    result = Runner(
+        compiled, Observers(plugins.pm), dry_run=True, logs_dir=logs, recording=RecordingOptions(enabled=False)
+    ).run()
+    elapsed = time.perf_counter() - t0
+    summary = result.summary
+    out: dict[str, Any] = {"scene": scene, "status": result.status, "seconds": elapsed}
+    if result.status != "succeeded":
+        out["error"] = summary.get("error")
+        return out
+    truth, outputs = summary["truth"], summary["outputs"]
+    initial = truth["initial"] if "initial" in truth else truth
+    final = truth["final"] if "final" in truth else truth
+    out["hole_error_deg"] = _angle(outputs["hole_vector"], initial["hole_vector_initial"])
+    out["tube_error_deg"] = _angle(outputs["tube_vector"], initial["tube_vector"])
+    out["residual_true_deg"] = final["hole_tube_angle_deg"]
+    out["iterations"] = outputs["iterations"]
+    out["final_angle_deg"] = outputs["final_angle_deg"]
+    return out
+
+
+def bench_pipeline(n: int = 20) -> dict[str, Any]:
+    from microalign.engine.plugins import load_plugins
+
+    plugins = load_plugins()
+    logs = Path(tempfile.mkdtemp(prefix="microalign-bench-pipeline-"))
+    results = []
+    for k, scene in enumerate(scenes(n)):
+        r = run_scene(scene, logs, plugins)
+        results.append(r)
+        print(
+            f"  scene {k + 1:2}/{n} seed {scene.seed}: {r['status']}"
+            + (
+                f", hole {r['hole_error_deg']:.4f} tube {r['tube_error_deg']:.4f} residual "
+                f"{r['residual_true_deg']:.4f} deg, {r['iterations']} iteration(s), {r['seconds']:.1f} s"
+                if r["status"] == "succeeded"
+                else f": {r.get('error')}"
+            ),
+            file=sys.stderr,
+            flush=True,
+        )
+    ok = [r for r in results if r["status"] == "succeeded"]
+    figures: dict[str, Any] = {"pipeline_scenes": n, "pipeline_failed_scenes": n - len(ok)}
+    if not ok:
+        return figures
+    pose = [(r["hole_error_deg"], r) for r in ok] + [(r["tube_error_deg"], r) for r in ok]
+    worst_pose = max(pose, key=lambda x: x[0])
+    worst_res = max(ok, key=lambda r: r["residual_true_deg"])
+    figures.update(
+        {
+            "pose_error_mean_deg": round(float(np.mean([p for p, _ in pose])), 5),
+            "pose_error_max_deg": round(worst_pose[0], 5),
+            "pose_error_max_seed": worst_pose[1]["scene"].seed,
+            "hole_error_mean_deg": round(float(np.mean([r["hole_error_deg"] for r in ok])), 5),
+            "tube_error_mean_deg": round(float(np.mean([r["tube_error_deg"] for r in ok])), 5),
+            "align_residual_true_deg": round(worst_res["residual_true_deg"], 5),
+            "align_residual_true_mean_deg": round(float(np.mean([r["residual_true_deg"] for r in ok])), 5),
+            "align_residual_true_max_seed": worst_res["scene"].seed,
+            "align_iterations_max": max(r["iterations"] for r in ok),
+            "align_run_s_median": round(float(np.median([r["seconds"] for r in ok])), 3),
+        }
+    )
+    return figures
+
+
+def bench_dryrun(rounds: int = 3) -> dict[str, float]:
+    """Median wall time of ``microalign run recipes/align_tube_to_hole.yaml --dry-run``."""
+    exe = Path(sys.executable).parent / "microalign"
+    logs = Path(tempfile.mkdtemp(prefix="microalign-bench-dryrun-"))
+    times = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        subprocess.run(
+            [str(exe), "run", str(RECIPE), "--dry-run", "--logs", str(logs)], check=True, capture_output=True
+        )
+        times.append(time.perf_counter() - t0)
+    return {"dryrun_align_s": round(float(np.median(times)), 3)}
+
+
+def bench_autofocus(trials: int = 40, seed: int = 7) -> dict[str, float]:
+    """Focus on the sphere's equator from starts up to 100 um off, with the focus step's
+    defaults (Tenengrad over the whole frame, +-120 um, at most 12 frames)."""
+    sys.path.insert(0, str(ROOT / "tests" / "sim"))
+    from simhelpers import build_rig
+
+    from microalign.plugins.vision.focus import focus_measure, search_focus
+
+    rng = np.random.default_rng(seed)
+    frames, errors = [], []
+    rig = build_rig({"seed": seed})
+    dof = rig.truth()["depth_of_field_um"]
+    for _ in range(trials):
+        target = rig.truth()["cameras"]["L"]["focus_equator_um"]
+        start = target + rng.uniform(-100, 100)
+        count = 0
+
+        def at(z: float) -> float:
+            nonlocal count
+            count += 1
+            return focus_measure(rig.grab_at("L", z), "tenengrad", smooth_px=1.0)
+
+        result = search_focus(at, start, 120.0, tolerance_um=0.35, max_frames=12)
+        frames.append(count)
+        errors.append(abs(result.best_um - target) / dof)
+    return {
+        "autofocus_frames": int(max(frames)),
+        "autofocus_frames_mean": round(float(np.mean(frames)), 2),
+        "autofocus_error_dof": round(float(max(errors)), 4),
+        "autofocus_error_dof_mean": round(float(np.mean(errors)), 4),
+    }

@@ -1,0 +1,280 @@
+"""``select``: feature points on a camera's image, found by a detector or given by hand.
+
+Detectors (plugins/vision):
+
+- ``sphere_edge``: sub-pixel points on the sphere's silhouette (the outer side of its dark
+  refraction band), from one frame focused on the equator;
+- ``hole``: sub-pixel points on the hole's rim line, from a focus stack around the current
+  stage position (``stack_um`` offsets; the stage is put back afterwards);
+- ``tube``: the centre of the tube's sharp stretch on its centreline, in each frame of a sweep
+  of focus positions (``stack_um``); the points all lie on one fitted centreline and are
+  ordered from the tip towards the body;
+- ``manual``: the paper's way, points given in the recipe (``points``) or in a file
+  (``points_file``: a JSON list of ``[u, v]`` pairs, or text with one ``u v`` pair per line).
+
+Points are ``(u, v)`` pixels; what they belong to goes to the record with them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from microalign.engine import DeviceRef, StepContext, hookimpl, step
+from microalign.engine.errors import MeasurementError, MicroalignError
+from microalign.engine.protocols import Camera, FocusStage
+from microalign.plugins.steps.common import Model, Pixel, Region, scales
+
+Detector = Literal["sphere_edge", "hole", "tube", "manual"]
+DEFAULT_STACKS: dict[str, list[float]] = {
+    "hole": [-9.0, -6.0, -3.0, 0.0, 3.0, 6.0, 9.0],
+    "tube": [0.0, 20.0, 40.0, 60.0, 80.0, 100.0],
+}
+
+
+class SelectParams(Model):
+    camera: Annotated[str, DeviceRef(Camera)] = Field(description="The camera to grab from.")
+    detector: Detector = Field(description="sphere_edge, hole, tube, or manual.")
+    label: str | None = Field(None, description="What the points belong to (default: the detector).")
+    calibration: str | None = Field(
+        None, description="The camera's name in the calibration file (for its um/px scales)."
+    )
+    scale_um_per_px: Pixel | None = Field(None, description="(k_x, k_y) instead of the calibration's.")
+    region: Region | None = Field(None, description="Where the detector looks.")
+    stage: Annotated[str, DeviceRef(FocusStage)] | None = Field(
+        None, description="The camera's focus stage (hole and tube: the stack is taken with it)."
+    )
+    stack_um: list[float] | None = Field(
+        None,
+        min_length=1,
+        max_length=64,
+        description="Stage offsets (um) from its current position for the stack; "
+        "default [-9 .. 9 step 3] (hole), [0 .. 100 step 20] (tube).",
+    )
+    radius_um: float = Field(250.0, gt=0, description="sphere_edge: expected sphere radius.")
+    hole_diameter_um: float = Field(20.0, gt=0, description="hole: expected hole diameter.")
+    tube_diameter_um: float = Field(17.0, gt=0, description="tube: expected tube outer diameter.")
+    points: list[Pixel] | None = Field(None, description="manual: the points (u, v), px.")
+    points_file: str | None = Field(None, description="manual: file of points, relative to the recipe.")
+
+    @model_validator(mode="after")
+    def _check(self) -> SelectParams:
+        if self.detector == "manual":
+            if (self.points is None) == (self.points_file is None):
+                raise ValueError("manual selection needs exactly one of points and points_file")
+        elif self.points is not None or self.points_file is not None:
+            raise ValueError(f"points and points_file are for detector manual, not {self.detector}")
+        if self.detector in ("hole", "tube") and self.stage is None:
+            raise ValueError(f"detector {self.detector} takes a focus stack: give stage")
+        return self
+
+
+class SelectOutputs(Model):
+    points_px: list[Pixel] = Field(description="The points (u, v), px.")
+    count: int = Field(description="How many points.")
+    label: str = Field(description="What they belong to.")
+    center_px: Pixel | None = Field(None, description="The detector's own centre estimate (sphere_edge, hole).")
+    first_px: Pixel | None = Field(None, description="tube: the point nearest the tip.")
+    last_px: Pixel | None = Field(None, description="tube: the point farthest from the tip.")
+    direction_px: Pixel | None = Field(None, description="tube: unit image direction from the tip to the body.")
+    frames: int = Field(description="Frames grabbed.")
+
+
+@step("select", params=SelectParams, outputs=SelectOutputs)
+def select(ctx: StepContext, params: SelectParams) -> SelectOutputs:
+    """Find feature points on an image (sphere edge, hole rim, tube centreline) or take them by hand."""
+    label = params.label or params.detector
+    if params.detector == "manual":
+        pts = _manual_points(ctx, params)
+        ctx.log.points(params.camera, label, np.asarray(pts))
+        return SelectOutputs(points_px=pts, count=len(pts), label=label, frames=0)
+    camera = ctx.device(params.camera, Camera)
+    scale = scales(ctx, params.calibration, params.scale_um_per_px)
+    if params.detector == "sphere_edge":
+        return _sphere(ctx, params, camera, scale, label)
+    stage = ctx.device(params.stage or "", FocusStage)
+    frames, positions = _stack(ctx, params, camera, stage)
+    if params.detector == "hole":
+        return _hole(ctx, params, frames, scale, label)
+    return _tube(ctx, params, frames, positions, scale, label)
+
+
+def _grab(ctx: StepContext, params: SelectParams, camera: Camera, meta: dict[str, Any] | None = None) -> Any:
+    frame = camera.grab()
+    ctx.log.image(params.camera, frame.image, {**frame.meta, **(meta or {})})
+    return frame.image
+
+
+def _stack(
+    ctx: StepContext, params: SelectParams, camera: Camera, stage: FocusStage
+) -> tuple[list[Any], list[float]]:
+    """Frames at the stack's offsets from the stage's position; the stage is put back."""
+    home = stage.position_um()
+    offsets = params.stack_um or DEFAULT_STACKS[params.detector]
+    frames, positions = [], []
+    try:
+        for off in offsets:
+            ctx.check_cancelled()
+            stage.move_to(home + off)
+            at = stage.position_um()
+            frames.append(_grab(ctx, params, camera, {"focus_um": at}))
+            positions.append(at)
+    finally:
+        stage.move_to(home)
+    return frames, positions
+
+
+def _circle(c: Any) -> tuple[tuple[float, float], float] | None:
+    return None if c is None else ((float(c.center_px[0]), float(c.center_px[1])), float(c.radius_px))
+
+
+def _sphere(ctx: StepContext, params: SelectParams, camera: Camera, scale: Pixel, label: str) -> SelectOutputs:
+    from microalign.plugins.vision.sphere import find_sphere_edge
+
+    image = _grab(ctx, params, camera)
+    box = params.region.box_px if params.region else None
+    edge = find_sphere_edge(image, scale_um_per_px=scale, radius_um=params.radius_um, roi=box)
+    ctx.log.points(params.camera, label, edge.points_px, radius_px=1.0)
+    ctx.log.text(f"{ctx.step.id}: {len(edge.points_px)} silhouette points over {edge.arc_deg:.0f} deg of arc")
+    return SelectOutputs(
+        points_px=_pairs(edge.points_px),
+        count=len(edge.points_px),
+        label=label,
+        center_px=edge.rough_center_px,
+        frames=1,
+    )
+
+
+def _hole(ctx: StepContext, params: SelectParams, frames: list[Any], scale: Pixel, label: str) -> SelectOutputs:
+    from microalign.plugins.vision.hole import find_hole_rim
+
+    region = params.region
+    rim = find_hole_rim(
+        frames,
+        scale_um_per_px=scale,
+        hole_diameter_um=params.hole_diameter_um,
+        roi=region.box_px if region else None,
+        within=_circle(region.inside) if region else None,
+    )
+    ctx.log.points(params.camera, label, rim.points_px, radius_px=1.0)
+    ctx.log.ellipse(params.camera, f"{label}_detected", rim.center_px, rim.half_axes_px, rim.angle_deg)
+    ctx.log.text(f"{ctx.step.id}: {len(rim.points_px)} rim points from {len(frames)} frames")
+    return SelectOutputs(
+        points_px=_pairs(rim.points_px),
+        count=len(rim.points_px),
+        label=label,
+        center_px=rim.center_px,
+        frames=len(frames),
+    )
+
+
+def _tube(
+    ctx: StepContext,
+    params: SelectParams,
+    frames: list[Any],
+    positions: list[float],
+    scale: Pixel,
+    label: str,
+) -> SelectOutputs:
+    from microalign.plugins.vision.fit import fit_line
+    from microalign.plugins.vision.tube import find_tube
+
+    region = params.region
+    found, failures = [], []
+    for image, at in zip(frames, positions, strict=True):
+        try:
+            found.append(
+                find_tube(
+                    image,
+                    scale_um_per_px=scale,
+                    outer_diameter_um=params.tube_diameter_um,
+                    roi=region.box_px if region else None,
+                    exclude_circle=_circle(region.outside) if region else None,
+                )
+            )
+        except MeasurementError as exc:
+            failures.append(f"{at:.1f} um: {exc}")
+    if len(found) < 2:
+        raise MeasurementError(
+            f"tube: a sharp stretch was found in {len(found)} of {len(frames)} frames, two are needed "
+            "(" + "; ".join(failures) + ")"
+        )
+    for f in failures:
+        ctx.log.text(f"{ctx.step.id}: no sharp stretch at {f}", "debug")
+    # One centreline for all frames: every sharp-stretch centre is moved onto it.
+    mids = np.concatenate([t.midpoints_px for t in found])
+    line = fit_line(mids * np.array(scale))
+    p0 = np.array(line.point)
+    d = np.array(line.direction)
+    heading = np.mean([t.direction_px for t in found], axis=0) * np.array(scale)
+    if d @ heading < 0:
+        d = -d
+    along = np.array([(np.array(t.point_px) * np.array(scale) - p0) @ d for t in found])
+    order = np.argsort(along)
+    on_line = [(p0 + along[i] * d) / np.array(scale) for i in order]
+    pts = _pairs(np.array(on_line))
+    d_px = d / np.array(scale)
+    d_px /= np.linalg.norm(d_px)
+    ctx.log.points(params.camera, label, np.array(on_line), radius_px=3.0)
+    ctx.log.line(params.camera, f"{label}_centreline", np.array([on_line[0], on_line[-1]]))
+    return SelectOutputs(
+        points_px=pts,
+        count=len(pts),
+        label=label,
+        first_px=pts[0],
+        last_px=pts[-1],
+        direction_px=(float(d_px[0]), float(d_px[1])),
+        frames=len(frames),
+    )
+
+
+def _pairs(a: Any) -> list[Pixel]:
+    return [(float(u), float(v)) for u, v in np.asarray(a, dtype=float)]
+
+
+def _manual_points(ctx: StepContext, params: SelectParams) -> list[Pixel]:
+    if params.points is not None:
+        return list(params.points)
+    path = ctx.recipe_dir / (params.points_file or "")
+    return read_points_file(path)
+
+
+def read_points_file(path: Path) -> list[Pixel]:
+    """Points from a JSON list of ``[u, v]`` or a text file of ``u v`` lines (``#`` comments)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise MicroalignError(f"points file {path}: cannot read it ({exc.strerror})") from None
+    if text.lstrip().startswith("["):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise MicroalignError(f"{path}:{exc.lineno}:{exc.colno}: not valid JSON: {exc.msg}") from None
+        rows = [(i + 1, item) for i, item in enumerate(data)] if isinstance(data, list) else [(1, data)]
+    else:
+        rows = [
+            (n, line.split("#")[0].replace(",", " ").split())
+            for n, line in enumerate(text.splitlines(), 1)
+            if line.split("#")[0].strip()
+        ]
+    pts: list[Pixel] = []
+    for n, item in rows:
+        try:
+            u, v = (float(x) for x in item)
+        except (TypeError, ValueError):
+            raise MicroalignError(f"{path}:{n}: expected a point as two numbers u v, got {item!r}") from None
+        if not (np.isfinite(u) and np.isfinite(v)):
+            raise MicroalignError(f"{path}:{n}: point ({u}, {v}) is not finite")
+        pts.append((u, v))
+    if not pts:
+        raise MicroalignError(f"points file {path} holds no points")
+    return pts
+
+
+@hookimpl
+def microalign_register_steps(register) -> None:  # type: ignore[no-untyped-def]
+    register(select)
