@@ -20,8 +20,8 @@ vars:
   hole_direction: [-0.0599, 0.1073, 0.9924]    # true hole direction (M) at the start; normalised
   tube_direction: [0.0303, 0.0115, 0.9995]     # true tube direction (M), tip to body; normalised
   tolerance_deg: 0.05                          # the loop stops when hole and tube agree this well
-  hole_search_um: [140, 110]                   # hole focus search: centre behind the equator, half-width
-  tube_sweep_um: [10, 30, 50, 70, 90, 110, 130]   # tube sweep: focus offsets from the hole's focus
+  hole_search_um: 140                          # where to look for the hole, blurred: behind the equator
+  tube_sweep_um: [30, 55, 80, 105, 130]         # tube sweep: focus offsets from the hole's focus
 
 devices:
   bench:
@@ -40,21 +40,32 @@ steps:
   # ---------------------------------------------------------------- camera L
   - id: equator_L
     use: focus
-    with: {camera: cam_L, stage: focus_L}
+    with: {camera: cam_L, stage: focus_L, range_um: 30, max_frames: 8}
   - id: edge_L
     use: select
     with: {camera: cam_L, detector: sphere_edge, calibration: L}
   - id: sphere_L
     use: fit
     with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5}
-  - id: hole_focus_L
-    use: focus
+  - id: hole_seen_L
+    use: select
+    description: The hole, blurred, in a frame focused midway through where it can be.
     with:
       camera: cam_L
+      detector: hole_position
+      calibration: L
       stage: focus_L
-      center_um: "${equator_L.best_um + vars.hole_search_um[0]}"
-      range_um: ${vars.hole_search_um[1]}
+      center_um: "${equator_L.best_um + vars.hole_search_um}"
       region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
+  - id: hole_focus_L
+    use: predict_focus
+    description: On a sphere whose centre is in focus, the hole's image position gives its depth.
+    with:
+      calibration: L
+      reference_um: ${equator_L.best_um}
+      reference_px: ${sphere_L.center_px}
+      point_px: ${hole_seen_L.center_px}
+      distance_um: 249.8
   - id: rim_points_L
     use: select
     with:
@@ -62,6 +73,7 @@ steps:
       detector: hole
       calibration: L
       stage: focus_L
+      center_um: ${hole_focus_L.focus_um}
       region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
   - id: rim_L
     use: fit
@@ -73,27 +85,39 @@ steps:
       detector: tube
       calibration: L
       stage: focus_L
+      center_um: ${hole_focus_L.focus_um}
       stack_um: ${vars.tube_sweep_um}
       region: {outside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px + 30}"}}
 
   # ---------------------------------------------------------------- camera R
   - id: equator_R
     use: focus
-    with: {camera: cam_R, stage: focus_R}
+    with: {camera: cam_R, stage: focus_R, range_um: 30, max_frames: 8}
   - id: edge_R
     use: select
     with: {camera: cam_R, detector: sphere_edge, calibration: R}
   - id: sphere_R
     use: fit
     with: {points: "${edge_R.points_px}", model: circle, camera: cam_R, calibration: R, ransac_threshold_um: 0.5}
-  - id: hole_focus_R
-    use: focus
+  - id: hole_seen_R
+    use: select
+    description: The hole, blurred, in a frame focused midway through where it can be.
     with:
       camera: cam_R
+      detector: hole_position
+      calibration: R
       stage: focus_R
-      center_um: "${equator_R.best_um + vars.hole_search_um[0]}"
-      range_um: ${vars.hole_search_um[1]}
+      center_um: "${equator_R.best_um + vars.hole_search_um}"
       region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
+  - id: hole_focus_R
+    use: predict_focus
+    description: On a sphere whose centre is in focus, the hole's image position gives its depth.
+    with:
+      calibration: R
+      reference_um: ${equator_R.best_um}
+      reference_px: ${sphere_R.center_px}
+      point_px: ${hole_seen_R.center_px}
+      distance_um: 249.8
   - id: rim_points_R
     use: select
     with:
@@ -101,6 +125,7 @@ steps:
       detector: hole
       calibration: R
       stage: focus_R
+      center_um: ${hole_focus_R.focus_um}
       region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
   - id: rim_R
     use: fit
@@ -112,6 +137,7 @@ steps:
       detector: tube
       calibration: R
       stage: focus_R
+      center_um: ${hole_focus_R.focus_um}
       stack_um: ${vars.tube_sweep_um}
       region: {outside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px + 30}"}}
 
@@ -133,6 +159,14 @@ steps:
   - id: plan
     use: compute_alignment
     with: {hole: "${hole.vector}", tube: "${tube.vector}", platform: platform}
+  # Once turned, the hole centre lies (nearly) along the tube, 249.8 um from the sphere centre:
+  # its focus is known without a search.
+  - id: expect_L
+    use: predict_focus
+    with: {calibration: L, reference_um: "${equator_L.best_um}", vector: "${tube.vector}", distance_um: 249.8}
+  - id: expect_R
+    use: predict_focus
+    with: {calibration: R, reference_um: "${equator_R.best_um}", vector: "${tube.vector}", distance_um: 249.8}
   - id: turn
     use: rotate
     with: {platform: platform, angles_deg: ["${plan.theta_x_deg}", "${plan.theta_y_deg}"]}
@@ -144,14 +178,6 @@ steps:
       max: 3
       until: ${check.within}
       steps:
-        - id: refocus_hole_L
-          use: focus
-          with:
-            camera: cam_L
-            stage: focus_L
-            center_um: ${hole_focus_L.best_um}
-            range_um: 60
-            region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
         - id: rerim_points_L
           use: select
           with:
@@ -159,18 +185,11 @@ steps:
             detector: hole
             calibration: L
             stage: focus_L
+            center_um: ${expect_L.focus_um}
             region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
         - id: rerim_L
           use: fit
           with: {points: "${rerim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3}
-        - id: refocus_hole_R
-          use: focus
-          with:
-            camera: cam_R
-            stage: focus_R
-            center_um: ${hole_focus_R.best_um}
-            range_um: 60
-            region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
         - id: rerim_points_R
           use: select
           with:
@@ -178,6 +197,7 @@ steps:
             detector: hole
             calibration: R
             stage: focus_R
+            center_um: ${expect_R.focus_um}
             region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
         - id: rerim_R
           use: fit

@@ -26,7 +26,7 @@ steps:
   # ---- camera L: the sphere centre, then the hole centre
   - id: equator_L
     use: focus
-    with: {camera: cam_L, stage: focus_L}
+    with: {camera: cam_L, stage: focus_L, range_um: 30, max_frames: 8}
   - id: edge_L
     use: select
     with: {camera: cam_L, detector: sphere_edge, calibration: L}
@@ -41,6 +41,7 @@ steps:
       stage: focus_L
       center_um: "${equator_L.best_um + 140}"
       range_um: 110
+      require_converged: false    # the rim spans ~16 um of depth: a plateau, not an edge's peak
       region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
   - id: rim_points_L
     use: select
@@ -57,7 +58,7 @@ steps:
   # ---- camera R: the same
   - id: equator_R
     use: focus
-    with: {camera: cam_R, stage: focus_R}
+    with: {camera: cam_R, stage: focus_R, range_um: 30, max_frames: 8}
   - id: edge_R
     use: select
     with: {camera: cam_R, detector: sphere_edge, calibration: R}
@@ -71,6 +72,7 @@ steps:
       stage: focus_R
       center_um: "${equator_R.best_um + 140}"
       range_um: 110
+      require_converged: false    # the rim spans ~16 um of depth: a plateau, not an edge's peak
       region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
   - id: rim_points_R
     use: select

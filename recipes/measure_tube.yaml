@@ -27,7 +27,7 @@ steps:
   # The sphere's disc is where the tube is not: fit it first, then look outside it.
   - id: equator_L
     use: focus
-    with: {camera: cam_L, stage: focus_L}
+    with: {camera: cam_L, stage: focus_L, range_um: 30, max_frames: 8}
   - id: edge_L
     use: select
     with: {camera: cam_L, detector: sphere_edge, calibration: L}
@@ -46,7 +46,7 @@ steps:
 
   - id: equator_R
     use: focus
-    with: {camera: cam_R, stage: focus_R}
+    with: {camera: cam_R, stage: focus_R, range_um: 30, max_frames: 8}
   - id: edge_R
     use: select
     with: {camera: cam_R, detector: sphere_edge, calibration: R}

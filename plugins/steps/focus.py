@@ -34,7 +34,10 @@ class FocusParams(Model):
     max_frames: int = Field(12, ge=3, le=200, description="Most frames the search may take.")
     region: Region | None = Field(None, description="Where the measure looks; default: the whole frame.")
     smooth_px: float = Field(
-        1.0, ge=0, le=10, description="Gaussian pre-smoothing (px) against noise before the measure."
+        0.0, ge=0, le=10, description="Gaussian pre-smoothing (px, after binning) against noise."
+    )
+    binning: int = Field(
+        2, ge=1, le=8, description="Average NxN pixels before the measure: less noise, N^2 times less work."
     )
     require_converged: bool = Field(
         True, description="Fail when the peak is at the range's edge or the peak fit is rejected."
@@ -53,12 +56,18 @@ class FocusOutputs(Model):
 @step("focus", params=FocusParams, outputs=FocusOutputs)
 def focus(ctx: StepContext, params: FocusParams) -> FocusOutputs:
     """Autofocus: search the stage range for the sharpest frame and leave the stage there."""
+    import cv2
+    import numpy as np
+
     from microalign.plugins.vision.focus import focus_measure, search_focus
 
     camera = ctx.device(params.camera, Camera)
     stage = ctx.device(params.stage, FocusStage)
     width, height = camera.image_size_px()
     mask = region_mask(params.region, (height, width))
+    b = params.binning
+    if mask is not None and b > 1:
+        mask = cv2.resize(mask.astype(np.uint8), (width // b, height // b), interpolation=cv2.INTER_NEAREST) > 0
     name = f"{ctx.step.id}.{params.measure}"
 
     def measure_at(position_um: float) -> float:
@@ -67,7 +76,10 @@ def focus(ctx: StepContext, params: FocusParams) -> FocusOutputs:
         frame = camera.grab()
         at = stage.position_um()
         ctx.log.image(params.camera, frame.image, {**frame.meta, "focus_um": at})
-        value = focus_measure(frame.image, params.measure, mask=mask, smooth_px=params.smooth_px)
+        image = frame.image
+        if b > 1:
+            image = cv2.resize(image, (width // b, height // b), interpolation=cv2.INTER_AREA)
+        value = focus_measure(image, params.measure, mask=mask, smooth_px=params.smooth_px)
         ctx.log.scalar(name, value)
         return value
 

@@ -9,11 +9,13 @@ uncertainty propagated from the points' uncertainties. The vector is drawn in ``
 
 from __future__ import annotations
 
-from typing import Annotated
+import math
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
 from microalign.engine import DeviceRef, StepContext, hookimpl, step
+from microalign.engine.errors import MeasurementError
 from microalign.engine.protocols import Camera
 from microalign.plugins.steps.common import Model, Pixel, Vec3, camera_model
 
@@ -90,6 +92,61 @@ def measure(ctx: StepContext, params: MeasureParams) -> MeasureOutputs:
     )
 
 
+class PredictParams(Model):
+    calibration: str = Field(description="The camera's name in the calibration file.")
+    reference_um: float = Field(description="Stage position that focuses on the reference point (the sphere centre).")
+    distance_um: float = Field(gt=0, description="Distance of the point from the reference point, um.")
+    vector: Vec3 | None = Field(None, description="Direction from the reference point to the point (M).")
+    point_px: Pixel | None = Field(
+        None, description="Or: the point's image, with the reference point's image in reference_px."
+    )
+    reference_px: Pixel | None = Field(None, description="The reference point's image (u, v), px.")
+    side: Literal["far", "near"] = Field(
+        "far", description="With point_px: the point lies behind (far) or in front of (near) the reference."
+    )
+
+    @model_validator(mode="after")
+    def _one_way(self) -> PredictParams:
+        if (self.vector is None) == (self.point_px is None):
+            raise ValueError("give either vector, or point_px with reference_px")
+        if self.point_px is not None and self.reference_px is None:
+            raise ValueError("point_px needs reference_px (the reference point's image)")
+        return self
+
+
+class PredictOutputs(Model):
+    focus_um: float = Field(description="Stage position that focuses on the point, um.")
+    depth_um: float = Field(description="Its depth behind the reference point along the optical axis, um.")
+
+
+@step("predict_focus", params=PredictParams, outputs=PredictOutputs)
+def predict_focus(ctx: StepContext, params: PredictParams) -> PredictOutputs:
+    """Where a camera's focus stage must go to see a point at a known distance from one in focus.
+
+    A stage reading is the depth a.(p - p_c) of the focal plane (larger is farther). Given the
+    direction ``vector``, the point ``reference + distance * vector`` is in focus at
+    ``reference_um + distance a.vector``. Given instead the point's image, its offset in the
+    image plane is w (Eq. 1), and a point at ``distance`` from the reference lies
+    ``sqrt(distance^2 - |w|^2)`` behind (``far``) or in front of (``near``) it: the hole, found in
+    a blurred frame, on a sphere whose centre is in focus."""
+    import numpy as np
+
+    cam = camera_model(ctx, params.calibration)
+    if params.vector is not None:
+        v = np.asarray(params.vector, dtype=float)
+        depth = params.distance_um * float(cam.a @ (v / np.linalg.norm(v)))
+    else:
+        w = cam.image_to_world(np.subtract(params.point_px, params.reference_px or (0.0, 0.0)))
+        rho = float(np.linalg.norm(w))
+        if rho > params.distance_um:
+            raise MeasurementError(
+                f"the point's image lies {rho:.1f} um from the reference's, farther than distance_um "
+                f"{params.distance_um:g}: it cannot be on that sphere"
+            )
+        depth = math.sqrt(params.distance_um**2 - rho**2) * (1.0 if params.side == "far" else -1.0)
+    return PredictOutputs(focus_um=params.reference_um + depth, depth_um=depth)
+
+
 def _vec(v: object) -> Vec3:
     x, y, z = (float(c) for c in v)  # type: ignore[attr-defined]
     return (x, y, z)
@@ -98,3 +155,4 @@ def _vec(v: object) -> Vec3:
 @hookimpl
 def microalign_register_steps(register) -> None:  # type: ignore[no-untyped-def]
     register(measure)
+    register(predict_focus)

@@ -4,6 +4,8 @@ Detectors (plugins/vision):
 
 - ``sphere_edge``: sub-pixel points on the sphere's silhouette (the outer side of its dark
   refraction band), from one frame focused on the equator;
+- ``hole_position``: the hole's rough centre (within ten pixels or so) in one frame at
+  ``center_um``, even 60 um out of focus: the largest compact dark blob in the region;
 - ``hole``: sub-pixel points on the hole's rim line, from a focus stack around the current
   stage position (``stack_um`` offsets; the stage is put back afterwards);
 - ``tube``: the centre of the tube's sharp stretch on its centreline, in each frame of a sweep
@@ -29,10 +31,11 @@ from microalign.engine.errors import MeasurementError, MicroalignError
 from microalign.engine.protocols import Camera, FocusStage
 from microalign.plugins.steps.common import Model, Pixel, Region, scales
 
-Detector = Literal["sphere_edge", "hole", "tube", "manual"]
+Detector = Literal["sphere_edge", "hole_position", "hole", "tube", "manual"]
 DEFAULT_STACKS: dict[str, list[float]] = {
-    "hole": [-9.0, -6.0, -3.0, 0.0, 3.0, 6.0, 9.0],
-    "tube": [0.0, 20.0, 40.0, 60.0, 80.0, 100.0],
+    "hole_position": [0.0],
+    "hole": [-10.0, -5.0, 0.0, 5.0, 10.0],
+    "tube": [0.0, 30.0, 60.0, 90.0],
 }
 
 
@@ -48,12 +51,15 @@ class SelectParams(Model):
     stage: Annotated[str, DeviceRef(FocusStage)] | None = Field(
         None, description="The camera's focus stage (hole and tube: the stack is taken with it)."
     )
+    center_um: float | None = Field(
+        None, description="Stage position the stack's offsets are taken from; default: where the stage is."
+    )
     stack_um: list[float] | None = Field(
         None,
         min_length=1,
         max_length=64,
         description="Stage offsets (um) from its current position for the stack; "
-        "default [-9 .. 9 step 3] (hole), [0 .. 100 step 20] (tube).",
+        "default [-10 .. 10 step 5] (hole; extended where the rim reaches past it), [0 .. 90 step 30] (tube).",
     )
     radius_um: float = Field(250.0, gt=0, description="sphere_edge: expected sphere radius.")
     hole_diameter_um: float = Field(20.0, gt=0, description="hole: expected hole diameter.")
@@ -68,7 +74,7 @@ class SelectParams(Model):
                 raise ValueError("manual selection needs exactly one of points and points_file")
         elif self.points is not None or self.points_file is not None:
             raise ValueError(f"points and points_file are for detector manual, not {self.detector}")
-        if self.detector in ("hole", "tube") and self.stage is None:
+        if self.detector in ("hole_position", "hole", "tube") and self.stage is None:
             raise ValueError(f"detector {self.detector} takes a focus stack: give stage")
         return self
 
@@ -97,10 +103,15 @@ def select(ctx: StepContext, params: SelectParams) -> SelectOutputs:
     if params.detector == "sphere_edge":
         return _sphere(ctx, params, camera, scale, label)
     stage = ctx.device(params.stage or "", FocusStage)
-    frames, positions = _stack(ctx, params, camera, stage)
+    offsets = params.stack_um or DEFAULT_STACKS[params.detector]
+    if params.center_um is not None:
+        offsets = [params.center_um - stage.position_um() + off for off in offsets]
+    frames, positions = _stack(ctx, params, camera, stage, offsets)
+    if params.detector == "hole_position":
+        return _hole_position(ctx, params, frames[0], scale, label)
     if params.detector == "hole":
-        return _hole(ctx, params, frames, scale, label)
-    return _tube(ctx, params, frames, positions, scale, label)
+        return _hole(ctx, params, camera, stage, frames, positions, scale, label)
+    return _tube(ctx, params, camera, stage, frames, positions, scale, label)
 
 
 def _grab(ctx: StepContext, params: SelectParams, camera: Camera, meta: dict[str, Any] | None = None) -> Any:
@@ -110,11 +121,10 @@ def _grab(ctx: StepContext, params: SelectParams, camera: Camera, meta: dict[str
 
 
 def _stack(
-    ctx: StepContext, params: SelectParams, camera: Camera, stage: FocusStage
+    ctx: StepContext, params: SelectParams, camera: Camera, stage: FocusStage, offsets: list[float]
 ) -> tuple[list[Any], list[float]]:
-    """Frames at the stack's offsets from the stage's position; the stage is put back."""
+    """Frames at ``offsets`` from the stage's position; the stage is put back."""
     home = stage.position_um()
-    offsets = params.stack_um or DEFAULT_STACKS[params.detector]
     frames, positions = [], []
     try:
         for off in offsets:
@@ -149,17 +159,65 @@ def _sphere(ctx: StepContext, params: SelectParams, camera: Camera, scale: Pixel
     )
 
 
-def _hole(ctx: StepContext, params: SelectParams, frames: list[Any], scale: Pixel, label: str) -> SelectOutputs:
-    from microalign.plugins.vision.hole import find_hole_rim
+def _hole_position(ctx: StepContext, params: SelectParams, image: Any, scale: Pixel, label: str) -> SelectOutputs:
+    from microalign.plugins.vision.hole import locate_hole
 
     region = params.region
-    rim = find_hole_rim(
-        frames,
+    (u, v), _ = locate_hole(
+        image,
         scale_um_per_px=scale,
         hole_diameter_um=params.hole_diameter_um,
         roi=region.box_px if region else None,
         within=_circle(region.inside) if region else None,
     )
+    ctx.log.points(params.camera, label, np.array([[u, v]]), radius_px=6.0)
+    return SelectOutputs(points_px=[(u, v)], count=1, label=label, center_px=(u, v), frames=1)
+
+
+def _hole(
+    ctx: StepContext,
+    params: SelectParams,
+    camera: Camera,
+    stage: FocusStage,
+    frames: list[Any],
+    positions: list[float],
+    scale: Pixel,
+    label: str,
+) -> SelectOutputs:
+    from microalign.plugins.vision.hole import find_hole_rim
+
+    region = params.region
+
+    def detect(rough: Pixel | None) -> Any:
+        return find_hole_rim(
+            frames,
+            scale_um_per_px=scale,
+            hole_diameter_um=params.hole_diameter_um,
+            rough_center_px=rough,
+            roi=region.box_px if region else None,
+            within=_circle(region.inside) if region else None,
+        )
+
+    rim = detect(None)
+    # The rim spans its own depth: when many of its points are sharpest in the stack's first or
+    # last frame, it goes on beyond that end. Extend the stack there (twice at most) and redo.
+    step_um = (max(positions) - min(positions)) / max(len(positions) - 1, 1) or 3.0
+    for _ in range(2):
+        order = np.argsort(positions)
+        first = np.mean(rim.frame_index == order[0])
+        last = np.mean(rim.frame_index == order[-1])
+        extra = []
+        if first > 0.3:
+            extra += [min(positions) - step_um * k for k in (1, 2)]
+        if last > 0.3:
+            extra += [max(positions) + step_um * k for k in (1, 2)]
+        if not extra:
+            break
+        home = stage.position_um()
+        more, at = _stack(ctx, params, camera, stage, [e - home for e in extra])
+        frames, positions = frames + more, positions + at
+        ctx.log.text(f"{ctx.step.id}: the rim reaches past the stack; {len(extra)} more frames", "debug")
+        rim = detect(rim.center_px)
     ctx.log.points(params.camera, label, rim.points_px, radius_px=1.0)
     ctx.log.ellipse(params.camera, f"{label}_detected", rim.center_px, rim.half_axes_px, rim.angle_deg)
     ctx.log.text(f"{ctx.step.id}: {len(rim.points_px)} rim points from {len(frames)} frames")
@@ -175,6 +233,8 @@ def _hole(ctx: StepContext, params: SelectParams, frames: list[Any], scale: Pixe
 def _tube(
     ctx: StepContext,
     params: SelectParams,
+    camera: Camera,
+    stage: FocusStage,
     frames: list[Any],
     positions: list[float],
     scale: Pixel,
@@ -184,8 +244,15 @@ def _tube(
     from microalign.plugins.vision.tube import find_tube
 
     region = params.region
+    hint = None
+    if region is not None and region.outside is not None:
+        # The tube hangs away from the sphere: its body lies away from the disc it is kept out of.
+        h, w = frames[0].shape[:2]
+        away = np.array([(w - 1) / 2, (h - 1) / 2]) - np.array(region.outside.center_px)
+        hint = (float(away[0]), float(away[1]))
     found, failures = [], []
-    for image, at in zip(frames, positions, strict=True):
+
+    def detect(image: Any, at: float) -> None:
         try:
             found.append(
                 find_tube(
@@ -194,13 +261,29 @@ def _tube(
                     outer_diameter_um=params.tube_diameter_um,
                     roi=region.box_px if region else None,
                     exclude_circle=_circle(region.outside) if region else None,
+                    direction_hint=hint,
                 )
             )
         except MeasurementError as exc:
             failures.append(f"{at:.1f} um: {exc}")
+
+    for image, at in zip(frames, positions, strict=True):
+        detect(image, at)
+    # Too few frames with a sharp stretch in view: sweep on beyond both ends (twice at most).
+    spacing = (max(positions) - min(positions)) / max(len(positions) - 1, 1) or 20.0
+    for _ in range(2):
+        if len(found) >= 2:
+            break
+        home = stage.position_um()
+        extra = [min(positions) - spacing, max(positions) + spacing]
+        more, at = _stack(ctx, params, camera, stage, [e - home for e in extra])
+        for image, z in zip(more, at, strict=True):
+            detect(image, z)
+        positions = positions + at
+        ctx.log.text(f"{ctx.step.id}: the sweep found the tube sharp in {len(found)} frames; sweeping on", "debug")
     if len(found) < 2:
         raise MeasurementError(
-            f"tube: a sharp stretch was found in {len(found)} of {len(frames)} frames, two are needed "
+            f"tube: a sharp stretch was found in {len(found)} of {len(positions)} frames, two are needed "
             "(" + "; ".join(failures) + ")"
         )
     for f in failures:

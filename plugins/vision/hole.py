@@ -74,24 +74,26 @@ def locate_hole(
 
     ``roi`` ``(u0, v0, u1, v1)`` and ``within`` ``((u, v), radius_px)`` restrict the search
     (for instance to the sphere's disc, away from the silhouette)."""
+    # A quarter of the resolution (a pixel is ~1.2 um) finds a 20 um hole well enough.
+    f = 4
     full = as_float_image(image)
-    img = cv2.resize(full, (full.shape[1] // 2, full.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    img = cv2.resize(full, (full.shape[1] // f, full.shape[0] // f), interpolation=cv2.INTER_AREA)
     h, w = img.shape
-    kx, ky = scale_um_per_px[0] * 2, scale_um_per_px[1] * 2
+    kx, ky = scale_um_per_px[0] * f, scale_um_per_px[1] * f
     size_px = hole_diameter_um / min(kx, ky)
-    fine = cv2.GaussianBlur(img, (0, 0), 1.0)
-    coarse = cv2.GaussianBlur(img, (0, 0), max(size_px, 4.0))
+    fine = cv2.GaussianBlur(img, (0, 0), 0.7)
+    coarse = cv2.GaussianBlur(img, (0, 0), max(size_px, 3.0))
     dog = coarse - fine  # positive where darker than the surroundings
     allowed = np.ones((h, w), dtype=bool)
     if roi is not None:
-        u0, v0, u1, v1 = (c // 2 for c in roi)
+        u0, v0, u1, v1 = (c // f for c in roi)
         box = np.zeros_like(allowed)
         box[max(v0, 0) : max(v1, 0), max(u0, 0) : max(u1, 0)] = True
         allowed &= box
     if within is not None:
         (cu, cv), r = within
         vv, uu = np.ogrid[:h, :w]
-        allowed &= (2 * uu - cu) ** 2 + (2 * vv - cv) ** 2 <= r * r
+        allowed &= (f * uu + (f - 1) / 2 - cu) ** 2 + (f * vv + (f - 1) / 2 - cv) ** 2 <= r * r
     margin = int(size_px / 2)
     allowed[:margin, :] = allowed[-margin:, :] = False
     allowed[:, :margin] = allowed[:, -margin:] = False
@@ -116,10 +118,10 @@ def locate_hole(
         )
     vs, us = np.nonzero(labels == best)
     weight = dog[vs, us]
-    cu = 2 * float((us * weight).sum() / weight.sum()) + 0.5
-    cv = 2 * float((vs * weight).sum() / weight.sum()) + 0.5
+    cu = f * float((us * weight).sum() / weight.sum()) + (f - 1) / 2
+    cv = f * float((vs * weight).sum() / weight.sum()) + (f - 1) / 2
     h, w = full.shape
-    half = int(2.4 * size_px)
+    half = int(1.2 * f * size_px)
     box_out = (max(int(cu) - half, 0), max(int(cv) - half, 0), min(int(cu) + half, w), min(int(cv) + half, h))
     return (cu, cv), box_out
 
@@ -206,7 +208,7 @@ def find_hole_rim(
     )
 
 
-def fit_line_profiles(s: F64, profiles: F64, s_start: F64, iterations: int = 8, half_width: int = 24) -> F64:
+def fit_line_profiles(s: F64, profiles: F64, s_start: F64, iterations: int = 6, half_width: int = 24) -> F64:
     """Centres ``(K,)`` of a thin dark line in ``K`` profiles ``(K, S)`` sampled at ``s``
     (evenly spaced), each searched within ``half_width`` samples of ``s_start``.
 
@@ -233,8 +235,9 @@ def fit_line_profiles(s: F64, profiles: F64, s_start: F64, iterations: int = 8, 
         r = y - (a * up * down + g * x)
         d_dx = a * e * lin / math.sqrt(2 * math.pi) * down + a * up * c * x * lin + g
         jac = np.stack([up * down, a * step * down, -a * up * lin, -d_dx / w, -d_dx * x / w, x], axis=2)
-        jtj = np.einsum("ksi,ksj->kij", jac, jac) + 1e-9 * np.eye(6)
-        jtr = np.einsum("ksi,ks->ki", jac, r)
+        jt = jac.transpose(0, 2, 1)
+        jtj = jt @ jac + 1e-9 * np.eye(6)
+        jtr = (jt @ r[..., None])[..., 0]
         try:
             delta = np.linalg.solve(jtj, jtr[..., None])[..., 0]
         except np.linalg.LinAlgError:
@@ -290,7 +293,7 @@ def _pick_rim(pts: F64, weight: F64, r_um: float, away: F64 | None) -> Ellipse:
         best: tuple[float, Ellipse, NDArray[np.bool_]] | None = None
         # Darker points are likelier rim points: sample in proportion to depth squared.
         prob = weight[idx] ** 2 / float((weight[idx] ** 2).sum()) if len(idx) else None
-        for _ in range(200):
+        for _ in range(120):
             if len(idx) < 6:
                 break
             e = _ellipse(pts[rng.choice(idx, 5, replace=False, p=prob)])

@@ -1,0 +1,383 @@
+"""Focus measures on a frame, and a frame-counting search for the sharpest focus position.
+
+Images are row-major ``(v, u)`` arrays (``H, W``); a region of interest is the half-open pixel box
+``(u0, v0, u1, v1)``. Positions are focus-stage readings in um.
+
+The search's model of a focus curve (a sharp edge, METHOD.md): the defocus blur is
+``sigma(z)^2 = s0^2 + beta^2 (z - z0)^2``, and a gradient measure of a blurred edge goes as
+``1 / sigma``, so
+
+    T(z) = A / sqrt(1 + ((z - z0) / w)^2) + B,        w = s0 / beta,
+
+with ``B`` a noise floor: a peak of full width ``2 sqrt(3) w`` with long ``1/|z - z0|`` tails.
+``1 / (T - B)^2`` is a parabola in ``z``; the search fits the whole model instead of trusting
+the best frame.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, cast
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from microalign.engine.errors import MeasurementError
+
+__all__ = ["FocusMeasure", "FocusSample", "FocusSearch", "focus_measure", "peak_from_samples", "search_focus"]
+
+F64 = NDArray[np.float64]
+Pixels = NDArray[np.integer[Any] | np.floating[Any]]
+FocusMeasure = Literal["tenengrad", "normalized_variance", "laplacian_variance", "brenner"]
+_BRENNER_X = np.array([[-1.0, 0.0, 1.0]], dtype=np.float32)
+
+
+def _crop(
+    image: NDArray[np.generic], roi: tuple[int, int, int, int] | None, mask: NDArray[np.bool_] | None
+) -> tuple[Pixels, NDArray[np.uint8] | None, float]:
+    """The roi's pixels (contiguous), its mask as uint8 (or None) and the scale to ``[0, 1]``."""
+    if image.ndim != 2:
+        raise MeasurementError(f"focus measure: expected a 2-D grayscale image, got shape {image.shape}")
+    h, w = image.shape
+    if image.dtype == np.uint8:
+        scale = 1.0 / 255.0
+    elif image.dtype == np.uint16:
+        scale = 1.0 / 65535.0
+    elif image.dtype in (np.float32, np.float64):
+        scale = 1.0  # float frames are taken as already in [0, 1]
+    else:
+        raise MeasurementError(
+            f"focus measure: unsupported image dtype {image.dtype} (uint8, uint16 or float)"
+        )
+    u0, v0, u1, v1 = (0, 0, w, h) if roi is None else roi
+    u0, u1 = max(0, min(u0, w)), max(0, min(u1, w))
+    v0, v1 = max(0, min(v0, h)), max(0, min(v1, h))
+    if u1 - u0 < 3 or v1 - v0 < 3:
+        raise MeasurementError(
+            f"focus measure: roi {roi} clipped to the {w}x{h} image is {max(u1 - u0, 0)}x{max(v1 - v0, 0)} px; "
+            "it needs at least 3x3"
+        )
+    crop = cast(Pixels, np.ascontiguousarray(image[v0:v1, u0:u1]))
+    if crop.dtype == np.float64:
+        crop = crop.astype(np.float32)  # cv2's derivative filters want 8U, 16U or 32F sources
+    if mask is None:
+        return crop, None, scale
+    if mask.shape != image.shape:
+        raise MeasurementError(
+            f"focus measure: mask shape {mask.shape} differs from the image's {image.shape}"
+        )
+    m = np.ascontiguousarray(mask[v0:v1, u0:u1], dtype=np.uint8)
+    if not m.any():
+        raise MeasurementError(f"focus measure: the mask selects no pixel inside roi {roi}")
+    return crop, m, scale
+
+
+def focus_measure(
+    image: NDArray[np.generic],
+    measure: FocusMeasure = "tenengrad",
+    *,
+    roi: tuple[int, int, int, int] | None = None,
+    mask: NDArray[np.bool_] | None = None,
+    smooth_px: float = 0.0,
+) -> float:
+    """A sharpness value of ``image`` ``(H, W)`` (uint8, uint16, or float in ``[0, 1]``).
+
+    Intensities ``I`` are scaled to ``[0, 1]`` of the type's full range, and every value is a mean
+    over the selected pixels, so it depends on neither the bit depth nor the roi's size:
+
+    - ``"tenengrad"``: ``mean(gx^2 + gy^2)``, Sobel 3x3 gradients normalised to intensity per px;
+    - ``"brenner"``: ``mean((I(u+1) - I(u-1))^2 + (I(v+1) - I(v-1))^2)``, squared 2-px differences;
+    - ``"laplacian_variance"``: ``var(I(u+1) + I(u-1) + I(v+1) + I(v-1) - 4 I)``;
+    - ``"normalized_variance"``: ``var(I) / mean(I)``.
+
+    ``roi = (u0, v0, u1, v1)`` is clipped to the image; a box of less than 3x3 px is an error.
+    ``mask`` ``(H, W)`` bool selects pixels inside the roi (the filters still see the whole roi).
+    ``smooth_px`` > 0 blurs with a Gaussian of that sigma (px) first. Pixel noise adds its own
+    variance to the gradient measures, a floor under the focus curve that lowers its contrast;
+    smoothing lowers the floor but also the peak's sharpness. Laplacian-family measures amplify
+    noise most and go flat on a sparse silhouette (METHOD.md).
+    """
+    crop, m, scale = _crop(image, roi, mask)
+    if smooth_px > 0:
+        crop = cv2.GaussianBlur(crop.astype(np.float32), (0, 0), smooth_px)
+    count = float(crop.size if m is None else np.count_nonzero(m))
+    if measure == "normalized_variance":
+        mean, std = cv2.meanStdDev(crop, mask=m)
+        mu = float(mean[0, 0]) * scale
+        if not mu > 0:
+            raise MeasurementError(
+                "focus measure: normalized_variance of a black image (mean 0) is undefined"
+            )
+        return float(std[0, 0] * scale) ** 2 / mu
+    # 8-bit frames filter exactly into int16 (|Sobel| <= 1020), about 4x faster than float32
+    depth = cv2.CV_16S if crop.dtype == np.uint8 else cv2.CV_32F
+    if measure == "tenengrad":
+        gx, gy = cv2.Sobel(crop, depth, 1, 0, ksize=3), cv2.Sobel(crop, depth, 0, 1, ksize=3)
+        gain = scale / 8.0  # the 3x3 Sobel is 8x a unit-step-per-px gradient
+    elif measure == "brenner":
+        gx, gy = cv2.filter2D(crop, depth, _BRENNER_X), cv2.filter2D(crop, depth, _BRENNER_X.T)
+        gain = scale
+    elif measure == "laplacian_variance":
+        lap = cv2.Laplacian(crop, depth, ksize=1)
+        return (float(cv2.meanStdDev(lap, mask=m)[1][0, 0]) * scale) ** 2
+    else:
+        raise MeasurementError(f"focus measure: unknown measure {measure!r}")
+    # cv2.norm accumulates in double: a float32 sum over a megapixel would lose digits
+    return (cv2.norm(gx, cv2.NORM_L2SQR, mask=m) + cv2.norm(gy, cv2.NORM_L2SQR, mask=m)) * gain**2 / count
+
+
+# ---------------------------------------------------------------------------------- the search
+
+
+@dataclass(frozen=True)
+class FocusSample:
+    position_um: float
+    value: float
+
+
+@dataclass(frozen=True)
+class FocusSearch:
+    best_um: float  # the estimated peak position
+    samples: tuple[FocusSample, ...]  # every frame taken, in order
+    peak_fit: str  # how best_um was obtained: "edge-model", "parabola" or "best-sample"
+    converged: bool  # False if the peak is at the range's edge or the fit was rejected
+    message: str  # why not converged ("" when converged)
+    sigma_um: float = math.inf  # 1-sigma of best_um from the edge-model fit (inf otherwise)
+
+
+@dataclass(frozen=True)
+class _ModelFit:
+    z0: float
+    w: float
+    a: float
+    b: float
+    sigma_z0: float
+    rms: float  # relative RMS residual
+    n: int  # samples fitted
+
+
+def _linear_ab(z: F64, t: F64, z0: F64, w: F64) -> tuple[F64, F64, F64]:
+    """For ``(K,)`` trial ``(z0, w)``: the weighted LS ``A, B`` and the relative residuals ``(K, N)``.
+    Multiplicative noise makes ``(model - T) / T`` the residual with equal variance."""
+    f = 1.0 / np.sqrt(1.0 + ((z[None, :] - z0[:, None]) / w[:, None]) ** 2)
+    g, one = f / t, 1.0 / t  # rows of the weighted design matrix [f/T, 1/T] against 1
+    sgg, sg1, s11 = np.sum(g * g, axis=1), g @ one, float(one @ one)
+    sg, s1 = g.sum(axis=1), float(one.sum())
+    det = sgg * s11 - sg1 * sg1
+    det = np.where(np.abs(det) > 1e-300, det, np.nan)
+    a, b = (sg * s11 - sg1 * s1) / det, (sgg * s1 - sg1 * sg) / det
+    return a, b, a[:, None] * g + b[:, None] * one[None, :] - 1.0
+
+
+def _fit_edge_model(z: F64, t: F64, lo: float, hi: float, w_max: float) -> _ModelFit | None:
+    """Least-squares ``(z0, w, A, B)`` of the model with ``z0`` in ``[lo, hi]``: a grid over
+    ``(z0, log w)`` (the model is linear in ``A, B``, solved exactly at each node), then
+    Gauss-Newton on all four. ``None`` if there is no fit with ``A > 0``."""
+    if len(z) < 5:
+        return None
+    spacing = float(np.min(np.diff(np.unique(z)))) if len(np.unique(z)) > 1 else 1.0
+    w_min = max(spacing / 20, 1e-6)
+    grid_z, grid_w = np.meshgrid(np.linspace(lo, hi, 81), np.geomspace(w_min, w_max, 24), indexing="ij")
+    zz, ww = grid_z.ravel(), grid_w.ravel()
+    a, b, r = _linear_ab(z, t, zz, ww)
+    cost = np.where(np.isfinite(a) & (a > 0), np.sum(r * r, axis=1), np.inf)
+    k = int(np.argmin(cost))
+    if not math.isfinite(float(cost[k])):
+        return None
+    p = np.array([zz[k], math.log(ww[k]), a[k], b[k]])
+
+    def residuals(q: F64) -> tuple[F64, F64]:
+        x = (z - q[0]) / math.exp(q[1])
+        f = 1.0 / np.sqrt(1.0 + x * x)
+        df = x * f**3  # df/dz0 = x f^3 / w and df/dlog(w) = x^2 f^3
+        jac = (
+            np.column_stack([q[2] * df / math.exp(q[1]), q[2] * x * x * f**3, f, np.ones_like(f)])
+            / t[:, None]
+        )
+        return (q[2] * f + q[3]) / t - 1.0, jac
+
+    res, jac = residuals(p)
+    for _ in range(30):
+        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+        for _ in range(12):  # Gauss-Newton with step halving: downhill and inside the bounds
+            trial = p + step
+            if lo <= trial[0] <= hi and trial[2] > 0 and math.log(w_min) <= trial[1] <= math.log(w_max):
+                res_t, jac_t = residuals(trial)
+                if float(res_t @ res_t) <= float(res @ res):
+                    break
+            step = step / 2
+        else:
+            break
+        p, res, jac = trial, res_t, jac_t
+        if abs(step[0]) < 1e-9 * (1 + abs(p[0])) and abs(step[1]) < 1e-9:
+            break
+    dof = len(z) - 4
+    s2 = float(res @ res) / dof if dof > 0 else math.inf
+    try:
+        cov = np.linalg.inv(jac.T @ jac)
+        sigma = math.sqrt(s2 * float(cov[0, 0])) if math.isfinite(s2) and cov[0, 0] > 0 else math.inf
+    except np.linalg.LinAlgError:
+        sigma = math.inf
+    rms = math.sqrt(float(res @ res) / len(z))
+    return _ModelFit(float(p[0]), math.exp(float(p[1])), float(p[2]), float(p[3]), sigma, rms, len(z))
+
+
+def _parabola_log(z: F64, t: F64, i: int) -> float | None:
+    """Vertex of the parabola through ``log T`` at the best sample and its two neighbours."""
+    if i == 0 or i == len(z) - 1 or np.any(t[i - 1 : i + 2] <= 0):
+        return None
+    c2, c1, _ = np.polyfit(z[i - 1 : i + 2], np.log(t[i - 1 : i + 2]), 2)
+    if not c2 < 0:
+        return None
+    return float(np.clip(-c1 / (2 * c2), z[i - 1], z[i + 1]))
+
+
+def _peak(samples: Sequence[FocusSample]) -> tuple[float, str, _ModelFit | None]:
+    z = np.array([s.position_um for s in samples], dtype=np.float64)
+    t = np.array([s.value for s in samples], dtype=np.float64)
+    order = np.argsort(z, kind="stable")
+    z, t = z[order], t[order]
+    i = int(np.argmax(t))
+    if len(z) < 3 or i == 0 or i == len(z) - 1 or not np.all(t > 0):
+        return float(z[i]), "best-sample", None
+    # only the peak between the best sample's neighbours counts: a second, weaker peak elsewhere
+    # in the range must not pull the fit, so the model sees the samples of this peak's slopes,
+    # from the best one down to where the curve turns up again (or the end of the scan)
+    left = i
+    while left > 0 and t[left - 1] <= t[left]:
+        left -= 1
+    right = i
+    while right < len(z) - 1 and t[right + 1] <= t[right]:
+        right += 1
+    zs, ts = z[left : right + 1], t[left : right + 1]
+    fit = _fit_edge_model(zs, ts, float(z[i - 1]), float(z[i + 1]), w_max=float(zs[-1] - zs[0]))
+    if fit is not None:
+        # far tails pin A w and B but barely z0, and are where a neighbour's tail or the real
+        # curve's departure from the model shows most: refit on the samples within 8 w if enough
+        near = np.abs(zs - fit.z0) < 8 * fit.w
+        if 6 <= np.count_nonzero(near) < len(zs):
+            fit = _fit_edge_model(
+                zs[near], ts[near], float(z[i - 1]), float(z[i + 1]), w_max=float(zs[-1] - zs[0])
+            )
+    if fit is not None and z[i - 1] < fit.z0 < z[i + 1]:
+        return fit.z0, "edge-model", fit
+    vertex = _parabola_log(z, t, i)
+    if vertex is not None:
+        return vertex, "parabola", None
+    return float(z[i]), "best-sample", None
+
+
+def peak_from_samples(samples: Sequence[FocusSample]) -> tuple[float, str]:
+    """The focus peak of a set of samples (any order) and how it was found: ``"edge-model"``
+    (the module docstring's model fitted to the best sample's peak, ``z0`` strictly between its
+    neighbours), ``"parabola"`` (on ``log T`` through the best sample and its neighbours) or
+    ``"best-sample"`` (too few samples, or the best one at the end of the scan)."""
+    best, how, _ = _peak(samples)
+    return best, how
+
+
+def search_focus(
+    measure_at: Callable[[float], float],
+    center_um: float,
+    half_range_um: float,
+    *,
+    tolerance_um: float,
+    max_frames: int = 12,
+    limits_um: tuple[float, float] | None = None,
+) -> FocusSearch:
+    """Find the position of the focus peak in ``[center - half_range, center + half_range]``
+    (clipped to ``limits_um``) with at most ``max_frames`` calls of ``measure_at(z)`` (move, grab,
+    measure: one frame each; ``z`` is always inside the range).
+
+    A coarse scan of about half the frames, evenly spaced over the range, finds the best peak
+    (so a weaker peak elsewhere cannot capture the search); the rest go one at a time where the
+    model fit says they help most: first to either side of the estimated peak at about one model
+    width ``w`` (the slopes carry the position information), then at the estimate itself. The
+    search stops early once the fit's 1-sigma is below a tenth of ``tolerance_um``.
+
+    ``converged`` is False, with a message, if the best sample is at an end of the range, the
+    model fit was rejected (``peak_fit`` is then ``"parabola"`` or ``"best-sample"``), or its
+    1-sigma exceeds ``tolerance_um``.
+    """
+    if max_frames < 3:
+        raise MeasurementError(f"focus search needs max_frames >= 3, got {max_frames}")
+    if not (half_range_um > 0 and tolerance_um > 0):
+        raise MeasurementError(
+            f"focus search: half_range_um ({half_range_um}) and tolerance_um ({tolerance_um}) must be positive"
+        )
+    lo, hi = center_um - half_range_um, center_um + half_range_um
+    if limits_um is not None:
+        lo, hi = max(lo, limits_um[0]), min(hi, limits_um[1])
+    if not hi > lo:
+        raise MeasurementError(
+            f"focus search: the range {center_um} +- {half_range_um} um lies outside the limits {limits_um}"
+        )
+    samples: list[FocusSample] = []
+
+    def take(z: float) -> None:
+        z = float(min(max(z, lo), hi))
+        samples.append(FocusSample(z, float(measure_at(z))))
+
+    n_coarse = min(max(3, max_frames // 2 + 1), max_frames)
+    for z in np.linspace(lo, hi, n_coarse):
+        take(float(z))
+    spacing = (hi - lo) / (n_coarse - 1)
+    edge_step = spacing / 2
+    while len(samples) < max_frames:
+        best, how, fit = _peak(samples)
+        if how == "best-sample" and best in (lo, hi):
+            # the peak is beyond the end, or between it and the next coarse frame: look inside,
+            # closer each time, until the frames say which (or the step is below the tolerance)
+            if edge_step < tolerance_um:
+                break
+            take(best - edge_step if best == hi else best + edge_step)
+            edge_step /= 2
+            continue
+        if fit is not None and fit.n >= 7 and fit.sigma_z0 < tolerance_um / 10:
+            # trust the sigma only with 3 degrees of freedom and frames on both slopes of the
+            # peak: tails alone fit the model closely yet place z0 by its shape, not by data
+            dz = np.array([s.position_um for s in samples]) - best
+            near = np.abs(dz) < 2 * fit.w
+            if np.any(near & (dz < 0)) and np.any(near & (dz > 0)):
+                break
+        w = fit.w if fit is not None else spacing / 4
+        step = min(max(w, 2 * tolerance_um), spacing / 2)
+        z_all = np.array([s.position_um for s in samples])
+        # the slopes on both sides of the estimate first (they carry the position), then its top;
+        # a candidate next to an earlier frame adds little, so take the first one clear of them
+        cands = np.clip(best + step * np.array([-1.0, 1.0, 0.0, -0.5, 0.5, -0.25, 0.25]), lo, hi)
+        gaps = np.min(np.abs(cands[:, None] - z_all[None, :]), axis=1)
+        clear = np.flatnonzero(gaps >= step / 3)
+        z_next = float(cands[clear[0]] if clear.size else cands[int(np.argmax(gaps))])
+        take(z_next)
+    best, how, fit = _peak(samples)
+    return _result(samples, best, how, fit, lo, hi, tolerance_um)
+
+
+def _result(
+    samples: list[FocusSample], best: float, how: str, fit: _ModelFit | None, lo: float, hi: float, tol: float
+) -> FocusSearch:
+    message = ""
+    if how == "best-sample" and best in (lo, hi):
+        message = f"the sharpest frame is at the end of the range ({best:.2f} um): widen or move the range"
+    elif how != "edge-model":
+        end = min(best - lo, hi - best)
+        message = (
+            f"the edge model was rejected, {how} estimate {end:.2f} um from the end of the range "
+            "(near the end, the peak may lie outside it)"
+        )
+    elif fit is not None and fit.sigma_z0 > tol:
+        message = (
+            f"the peak is uncertain to {fit.sigma_z0:.2f} um (1 sigma), more than the tolerance {tol} um"
+        )
+    return FocusSearch(
+        best_um=best,
+        samples=tuple(samples),
+        peak_fit=how,
+        converged=not message,
+        message=message,
+        sigma_um=fit.sigma_z0 if fit is not None else math.inf,
+    )
