@@ -12,8 +12,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# The whole closed-loop alignment on the simulated bench; prints each step and the result.
 demo: $(STAMP)
-	$(BIN)/microalign run recipes/bench_tour.yaml --dry-run
+	$(BIN)/microalign run recipes/align_tube_to_hole.yaml --dry-run
 
 test: $(STAMP) typecheck
 	$(BIN)/lint-imports

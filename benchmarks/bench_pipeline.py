@@ -169,7 +169,7 @@ def bench_autofocus(trials: int = 40, seed: int = 7) -> dict[str, float]:
     from microalign.plugins.vision.focus import focus_measure, search_focus
 
     rng = np.random.default_rng(seed)
-    frames, errors = [], []
+    frames, errors, worst = [], [], []
     rig = build_rig({"seed": seed})
     dof = rig.truth()["depth_of_field_um"]
     for _ in range(trials):
@@ -180,14 +180,16 @@ def bench_autofocus(trials: int = 40, seed: int = 7) -> dict[str, float]:
         def at(z: float) -> float:
             nonlocal count
             count += 1
-            return focus_measure(rig.grab_at("L", z), "tenengrad", smooth_px=1.0)
+            return focus_measure(rig.grab_at("L", z), "tenengrad")
 
         result = search_focus(at, start, 120.0, tolerance_um=0.35, max_frames=12)
         frames.append(count)
         errors.append(abs(result.best_um - target) / dof)
+        worst.append((abs(result.best_um - target) / dof, start - target))
     return {
         "autofocus_frames": int(max(frames)),
         "autofocus_frames_mean": round(float(np.mean(frames)), 2),
         "autofocus_error_dof": round(float(max(errors)), 4),
         "autofocus_error_dof_mean": round(float(np.mean(errors)), 4),
+        "autofocus_worst_start_offset_um": round(max(worst)[1], 2),
     }

@@ -104,7 +104,25 @@ def render() -> dict[str, float]:
     return bench_render()
 
 
+def pipeline() -> dict[str, object]:
+    from bench_pipeline import bench_autofocus, bench_dryrun, bench_pipeline
+
+    figures: dict[str, object] = {}
+    figures.update(bench_autofocus())
+    figures.update(bench_dryrun())
+    figures.update(bench_pipeline())
+    return figures
+
+
 TARGETS = {
+    "pose_error_mean_deg": ("<=", 0.05),
+    "pose_error_max_deg": ("<=", 0.1),
+    "align_residual_true_deg": ("<=", 0.05),
+    "align_iterations_max": ("<=", 3),
+    "pipeline_failed_scenes": ("<=", 0),
+    "dryrun_align_s": ("<=", 5.0),
+    "autofocus_frames": ("<=", 12),
+    "autofocus_error_dof": ("<=", 0.1),
     "engine_overhead_us_per_step": ("<=", 50.0),
     "engine_ratio_vs_plain": ("<=", 1.05),
     "cli_help_s": ("<=", 0.15),
@@ -114,7 +132,7 @@ TARGETS = {
 
 def main() -> int:
     figures: dict[str, object] = {}
-    for part in (engine_overhead, cli_help, render):
+    for part in (engine_overhead, cli_help, render, pipeline):
         print(f"bench: {part.__name__} ...", file=sys.stderr, flush=True)
         figures.update(part())
     versions = {}

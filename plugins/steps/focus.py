@@ -37,7 +37,10 @@ class FocusParams(Model):
         0.0, ge=0, le=10, description="Gaussian pre-smoothing (px, after binning) against noise."
     )
     binning: int = Field(
-        2, ge=1, le=8, description="Average NxN pixels before the measure: less noise, N^2 times less work."
+        1,
+        ge=1,
+        le=8,
+        description="Average NxN pixels before the measure: N^2 times less work, but a flatter peak.",
     )
     require_converged: bool = Field(
         True, description="Fail when the peak is at the range's edge or the peak fit is rejected."

@@ -33,6 +33,8 @@ F64 = NDArray[np.float64]
 Pixels = NDArray[np.integer[Any] | np.floating[Any]]
 FocusMeasure = Literal["tenengrad", "normalized_variance", "laplacian_variance", "brenner"]
 _BRENNER_X = np.array([[-1.0, 0.0, 1.0]], dtype=np.float32)
+FLAT_RISE = 0.15
+"""A curve whose best frame is less than 15 % above its worst has no peak worth trusting."""
 
 
 def _crop(
@@ -229,13 +231,18 @@ def _parabola_log(z: F64, t: F64, i: int) -> float | None:
     """Vertex of the parabola through ``log T`` at the best sample and its two neighbours."""
     if i == 0 or i == len(z) - 1 or np.any(t[i - 1 : i + 2] <= 0):
         return None
-    c2, c1, _ = np.polyfit(z[i - 1 : i + 2], np.log(t[i - 1 : i + 2]), 2)
+    (x1, x2, x3), (y1, y2, y3) = z[i - 1 : i + 2], np.log(t[i - 1 : i + 2])
+    if min(x2 - x1, x3 - x2) <= 1e-9 * max(1.0, abs(x2)):  # frames repeated at a clipped end
+        return None
+    # the parabola through three points, in closed form (polyfit warns on near-repeated x)
+    c2 = ((y3 - y2) / (x3 - x2) - (y2 - y1) / (x2 - x1)) / (x3 - x1)
     if not c2 < 0:
         return None
-    return float(np.clip(-c1 / (2 * c2), z[i - 1], z[i + 1]))
+    c1 = (y2 - y1) / (x2 - x1) - c2 * (x1 + x2)
+    return float(np.clip(-c1 / (2 * c2), x1, x3))
 
 
-def _peak(samples: Sequence[FocusSample]) -> tuple[float, str, _ModelFit | None]:
+def _peak(samples: Sequence[FocusSample], final: bool = False) -> tuple[float, str, _ModelFit | None]:
     z = np.array([s.position_um for s in samples], dtype=np.float64)
     t = np.array([s.value for s in samples], dtype=np.float64)
     order = np.argsort(z, kind="stable")
@@ -253,16 +260,18 @@ def _peak(samples: Sequence[FocusSample]) -> tuple[float, str, _ModelFit | None]
     while right < len(z) - 1 and t[right + 1] <= t[right]:
         right += 1
     zs, ts = z[left : right + 1], t[left : right + 1]
-    fit = _fit_edge_model(zs, ts, float(z[i - 1]), float(z[i + 1]), w_max=float(zs[-1] - zs[0]))
+    # the peak lies between the best sample's neighbours; when frames are dense about it, noise
+    # may make a neighbour the best, and the final estimate may look one frame further out
+    reach = 2 if final else 1
+    zlo, zhi = float(z[max(i - reach, 0)]), float(z[min(i + reach, len(z) - 1)])
+    fit = _fit_edge_model(zs, ts, zlo, zhi, w_max=float(zs[-1] - zs[0]))
     if fit is not None:
         # far tails pin A w and B but barely z0, and are where a neighbour's tail or the real
         # curve's departure from the model shows most: refit on the samples within 8 w if enough
         near = np.abs(zs - fit.z0) < 8 * fit.w
         if 6 <= np.count_nonzero(near) < len(zs):
-            fit = _fit_edge_model(
-                zs[near], ts[near], float(z[i - 1]), float(z[i + 1]), w_max=float(zs[-1] - zs[0])
-            )
-    if fit is not None and z[i - 1] < fit.z0 < z[i + 1]:
+            fit = _fit_edge_model(zs[near], ts[near], zlo, zhi, w_max=float(zs[-1] - zs[0]))
+    if fit is not None and zlo < fit.z0 < zhi:
         return fit.z0, "edge-model", fit
     vertex = _parabola_log(z, t, i)
     if vertex is not None:
@@ -322,15 +331,17 @@ def search_focus(
         samples.append(FocusSample(z, float(measure_at(z))))
 
     n_coarse = min(max(3, max_frames // 2 + 1), max_frames)
-    for z in np.linspace(lo, hi, n_coarse):
+    # the coarse frames sit at the centres of equal cells, not on the ends: an end frame sees
+    # only one side of the range, and the peak is never more than half a cell from a frame
+    spacing = (hi - lo) / n_coarse
+    for z in np.linspace(lo + spacing / 2, hi - spacing / 2, n_coarse):
         take(float(z))
-    spacing = (hi - lo) / (n_coarse - 1)
     edge_step = spacing / 2
     while len(samples) < max_frames:
         best, how, fit = _peak(samples)
         if how == "best-sample" and best in (lo, hi):
-            # the peak is beyond the end, or between it and the next coarse frame: look inside,
-            # closer each time, until the frames say which (or the step is below the tolerance)
+            # the peak is beyond the end, or between it and the next frame: look inside, closer
+            # each time, until the frames say which (or the step is below the tolerance)
             if edge_step < tolerance_um:
                 break
             take(best - edge_step if best == hi else best + edge_step)
@@ -354,6 +365,8 @@ def search_focus(
         z_next = float(cands[clear[0]] if clear.size else cands[int(np.argmax(gaps))])
         take(z_next)
     best, how, fit = _peak(samples)
+    if how != "edge-model":
+        best, how, fit = _peak(samples, final=True)
     return _result(samples, best, how, fit, lo, hi, tolerance_um)
 
 
@@ -361,7 +374,15 @@ def _result(
     samples: list[FocusSample], best: float, how: str, fit: _ModelFit | None, lo: float, hi: float, tol: float
 ) -> FocusSearch:
     message = ""
-    if how == "best-sample" and best in (lo, hi):
+    values = [s.value for s in samples]
+    low = min(values)
+    rise = (max(values) - low) / low if low > 0 else math.inf
+    if rise < FLAT_RISE:
+        message = (
+            f"the focus curve is flat: its highest frame is only {100 * rise:.1f} % above its lowest "
+            "(this measure sees no change of focus in this region)"
+        )
+    elif how == "best-sample" and best in (samples[0].position_um, max(s.position_um for s in samples), min(s.position_um for s in samples)):
         message = f"the sharpest frame is at the end of the range ({best:.2f} um): widen or move the range"
     elif how != "edge-model":
         end = min(best - lo, hi - best)
