@@ -83,7 +83,11 @@ def run_scene(scene: Scene, logs: Path, plugins: Any = None) -> dict[str, Any]:
     compiled = load_recipe(RECIPE, plugins.registry, scene.sets())
     t0 = time.perf_counter()
     result = Runner(
-        compiled, Observers(plugins.pm), dry_run=True, logs_dir=logs, recording=RecordingOptions(enabled=False)
+        compiled,
+        Observers(plugins.pm),
+        dry_run=True,
+        logs_dir=logs,
+        recording=RecordingOptions(enabled=False),
     ).run()
     elapsed = time.perf_counter() - t0
     summary = result.summary
@@ -92,11 +96,9 @@ def run_scene(scene: Scene, logs: Path, plugins: Any = None) -> dict[str, Any]:
         out["error"] = summary.get("error")
         return out
     truth, outputs = summary["truth"], summary["outputs"]
-    initial = truth["initial"] if "initial" in truth else truth
-    final = truth["final"] if "final" in truth else truth
-    out["hole_error_deg"] = _angle(outputs["hole_vector"], initial["hole_vector_initial"])
-    out["tube_error_deg"] = _angle(outputs["tube_vector"], initial["tube_vector"])
-    out["residual_true_deg"] = final["hole_tube_angle_deg"]
+    out["hole_error_deg"] = _angle(outputs["hole_vector"], truth["hole_vector_initial"])
+    out["tube_error_deg"] = _angle(outputs["tube_vector"], truth["tube_vector"])
+    out["residual_true_deg"] = truth["hole_tube_angle_deg"]  # the truth at the end of the run
     out["iterations"] = outputs["iterations"]
     out["final_angle_deg"] = outputs["final_angle_deg"]
     return out

@@ -149,8 +149,13 @@ def test_measure_recovers_a_direction_from_its_exact_projections(tmp_path, plugi
     m = result.summary["steps"]["m"]
     assert angle(m["vector"], true) < 1e-6
     # reversed image vectors give the reversed direction (the sign comes from the images)
-    body_rev = body.replace(f"from_px: [0, 0], to_px: [{dr[0]}, {dr[1]}]", f"from_px: [{dr[0]}, {dr[1]}], to_px: [0, 0]")
-    body_rev = body_rev.replace(f"from_px: [100, 200], to_px: [{100 + dl[0]}, {200 + dl[1]}]", f"from_px: [{100 + dl[0]}, {200 + dl[1]}], to_px: [100, 200]")
+    body_rev = body.replace(
+        f"from_px: [0, 0], to_px: [{dr[0]}, {dr[1]}]", f"from_px: [{dr[0]}, {dr[1]}], to_px: [0, 0]"
+    )
+    body_rev = body_rev.replace(
+        f"from_px: [100, 200], to_px: [{100 + dl[0]}, {200 + dl[1]}]",
+        f"from_px: [{100 + dl[0]}, {200 + dl[1]}], to_px: [100, 200]",
+    )
     rev = run(tmp_path, plugins, body_rev)
     mr = rev.summary["steps"]["m"]
     assert angle(mr["vector"], -true) < 1e-6
@@ -194,7 +199,11 @@ def test_fit_with_too_few_or_degenerate_points_is_a_clear_error(tmp_path, plugin
     result = run(tmp_path, plugins, body)
     assert result.status == "failed"
     assert "circle fit: 2 points given, at least 3 needed" in error(result)
-    line = run(tmp_path, plugins, "steps:\n  - {id: flat, use: fit, with: {points: [[0, 0], [1, 1], [2, 2], [3, 3]], model: circle}}\n")
+    line = run(
+        tmp_path,
+        plugins,
+        "steps:\n  - {id: flat, use: fit, with: {points: [[0, 0], [1, 1], [2, 2], [3, 3]], model: circle}}\n",
+    )
     assert line.status == "failed"
     assert "collinear" in error(line)
 

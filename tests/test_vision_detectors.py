@@ -20,7 +20,7 @@ from microalign.plugins.vision.hole import find_hole_rim, locate_hole
 from microalign.plugins.vision.sphere import find_sphere_edge
 
 sys.path.insert(0, str(TESTS / "sim"))
-from simhelpers import build_rig  # noqa: E402
+from simhelpers import build_rig
 
 
 @dataclass(frozen=True)

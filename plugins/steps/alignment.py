@@ -26,9 +26,12 @@ Angles = tuple[float, float]
 class AlignParams(Model):
     hole: Vec3 = Field(description="Hole vector measured at the platform's current angles (M).")
     tube: Vec3 = Field(description="Tube vector (M).")
-    platform: Annotated[str, DeviceRef(Platform)] = Field(description="The rotary platform carrying the sphere.")
+    platform: Annotated[str, DeviceRef(Platform)] = Field(
+        description="The rotary platform carrying the sphere."
+    )
     method: Literal["exact", "small_angle"] = Field(
-        "exact", description="Which solution theta_x_deg/theta_y_deg give: the exact two-axis one or the paper's rule."
+        "exact",
+        description="Which solution theta_x_deg/theta_y_deg give: the exact two-axis one or the paper's rule.",
     )
     max_angle_deg: float = Field(
         20.0, gt=0, le=180, description="Refuse to plan a turn larger than this (a measurement gone wrong)."
@@ -42,7 +45,9 @@ class AlignOutputs(Model):
     theta_y_deg: float = Field(description="Platform angle about y to move to (absolute), deg.")
     method: str = Field(description="Which solution theta_x/theta_y are.")
     small_angle_deg: Angles = Field(description="(theta_x, theta_y) by the paper's small-angle rule, deg.")
-    exact_deg: Angles | None = Field(description="(theta_x, theta_y) solving the two-axis problem exactly, deg.")
+    exact_deg: Angles | None = Field(
+        description="(theta_x, theta_y) solving the two-axis problem exactly, deg."
+    )
     residual_small_deg: float = Field(description="Angle the small-angle move would leave, deg.")
     residual_exact_deg: float | None = Field(description="Angle the exact move would leave, deg.")
     stacking: str = Field(description="The platform's stacking order (Rx.Ry or Ry.Rx).")
@@ -67,7 +72,9 @@ def compute_alignment(ctx: StepContext, params: AlignParams) -> AlignOutputs:
         )
     if params.method == "exact" and plan.exact_deg is None:
         raise MeasurementError(f"no exact two-axis solution: {plan.note}")
-    chosen = plan.exact_deg if params.method == "exact" and plan.exact_deg is not None else plan.small_angle_deg
+    chosen = (
+        plan.exact_deg if params.method == "exact" and plan.exact_deg is not None else plan.small_angle_deg
+    )
     reachable = plan.reachable_exact if params.method == "exact" else plan.reachable_small
     ctx.log.scalar("alignment.angle", plan.angle_deg, "deg")
     ctx.log.vector("rotation_axis", tuple(100.0 * plan.axis))
@@ -125,7 +132,9 @@ def rotate(ctx: StepContext, params: RotateParams) -> RotateOutputs:
 class VerifyParams(Model):
     hole: Vec3 = Field(description="The re-measured hole vector (M).")
     tube: Vec3 = Field(description="The tube vector (M).")
-    tolerance_deg: float = Field(0.05, gt=0, description="Aligned when the angle between them is at most this.")
+    tolerance_deg: float = Field(
+        0.05, gt=0, description="Aligned when the angle between them is at most this."
+    )
 
 
 class VerifyOutputs(Model):

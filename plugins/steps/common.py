@@ -24,7 +24,15 @@ if TYPE_CHECKING:
     from microalign.plugins.calibration import Calibration
     from microalign.plugins.geometry.camera import CameraModel
 
-__all__ = ["CircleArea", "Model", "Region", "camera_model", "load_calibration_cached", "region_mask", "scales"]
+__all__ = [
+    "CircleArea",
+    "Model",
+    "Region",
+    "camera_model",
+    "load_calibration_cached",
+    "region_mask",
+    "scales",
+]
 
 Pixel = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -75,7 +83,9 @@ def region_mask(region: Region | None, shape: tuple[int, ...]) -> NDArray[np.boo
             within = (uu - cu) ** 2 + (vv - cv) ** 2 <= r * r
             mask &= within if keep_inside else ~within
     if not mask.any():
-        raise MeasurementError(f"the region {region.model_dump(exclude_none=True)} selects no pixel of the frame")
+        raise MeasurementError(
+            f"the region {region.model_dump(exclude_none=True)} selects no pixel of the frame"
+        )
     return mask
 
 

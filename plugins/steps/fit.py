@@ -46,7 +46,9 @@ class FitOutputs(Model):
     radius_um: float | None = Field(description="Circle: radius (um, or px when fitting in pixels).")
     radius_px: float | None = Field(description="Circle: radius in pixels (mean of the two scales).")
     half_axes_um: tuple[float, float] | None = Field(description="Ellipse: half-axes (a >= b).")
-    angle_deg: float | None = Field(description="Ellipse or line: angle of the major axis or the line from +u.")
+    angle_deg: float | None = Field(
+        description="Ellipse or line: angle of the major axis or the line from +u."
+    )
     point_px: Pixel | None = Field(description="Line: a point on it, px.")
     direction_px: Pixel | None = Field(description="Line: unit direction, px.")
     rms_um: float = Field(description="RMS residual of the inliers (um, or px when fitting in pixels).")
@@ -67,7 +69,11 @@ def fit(ctx: StepContext, params: FitParams) -> FitOutputs:
             f"{params.model} fit: {len(pts)} points given, at least {max(need, params.min_points)} needed"
         )
     known = params.calibration is not None or params.scale_um_per_px is not None
-    scale = np.array(scales(ctx, params.calibration, params.scale_um_per_px) if known and not params.in_pixels else (1.0, 1.0))
+    scale = np.array(
+        scales(ctx, params.calibration, params.scale_um_per_px)
+        if known and not params.in_pixels
+        else (1.0, 1.0)
+    )
     q = pts * scale
     thr = params.ransac_threshold_um
     label = params.label or ctx.step.id
@@ -76,14 +82,22 @@ def fit(ctx: StepContext, params: FitParams) -> FitOutputs:
         c = fit_circle(q, ransac_threshold=thr)
         center = np.array(c.center) / scale
         radius_px = c.radius / float(scale.mean())
-        res, inl, sig = c.residuals, c.inliers, max(c.center_sigma[0] / scale[0], c.center_sigma[1] / scale[1])
+        res, inl, sig = (
+            c.residuals,
+            c.inliers,
+            max(c.center_sigma[0] / scale[0], c.center_sigma[1] / scale[1]),
+        )
         out = {"radius_um": c.radius, "radius_px": radius_px}
         if params.camera:
             ctx.log.circle(params.camera, label, (center[0], center[1]), radius_px)
     elif params.model == "ellipse":
         e = fit_ellipse(q, ransac_threshold=thr)
         center = np.array(e.center) / scale
-        res, inl, sig = e.residuals, e.inliers, max(e.center_sigma[0] / scale[0], e.center_sigma[1] / scale[1])
+        res, inl, sig = (
+            e.residuals,
+            e.inliers,
+            max(e.center_sigma[0] / scale[0], e.center_sigma[1] / scale[1]),
+        )
         out = {"half_axes_um": e.half_axes, "angle_deg": e.angle_deg}
         if params.camera:
             a, b = (x / float(scale.mean()) for x in e.half_axes)
@@ -117,7 +131,10 @@ def fit(ctx: StepContext, params: FitParams) -> FitOutputs:
         max_residual_um=worst,
         count=len(pts),
         inliers=int(inl.sum()),
-        **{k: out.get(k) for k in ("radius_um", "radius_px", "half_axes_um", "angle_deg", "point_px", "direction_px")},  # type: ignore[arg-type]
+        **{
+            k: out.get(k)
+            for k in ("radius_um", "radius_px", "half_axes_um", "angle_deg", "point_px", "direction_px")
+        },
     )
 
 

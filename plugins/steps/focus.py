@@ -8,7 +8,7 @@ focus curve go to the run's record.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
@@ -70,7 +70,9 @@ def focus(ctx: StepContext, params: FocusParams) -> FocusOutputs:
     mask = region_mask(params.region, (height, width))
     b = params.binning
     if mask is not None and b > 1:
-        mask = cv2.resize(mask.astype(np.uint8), (width // b, height // b), interpolation=cv2.INTER_NEAREST) > 0
+        mask = (
+            cv2.resize(mask.astype(np.uint8), (width // b, height // b), interpolation=cv2.INTER_NEAREST) > 0
+        )
     name = f"{ctx.step.id}.{params.measure}"
 
     def measure_at(position_um: float) -> float:
@@ -79,7 +81,7 @@ def focus(ctx: StepContext, params: FocusParams) -> FocusOutputs:
         frame = camera.grab()
         at = stage.position_um()
         ctx.log.image(params.camera, frame.image, {**frame.meta, "focus_um": at})
-        image = frame.image
+        image: Any = frame.image
         if b > 1:
             image = cv2.resize(image, (width // b, height // b), interpolation=cv2.INTER_AREA)
         value = focus_measure(image, params.measure, mask=mask, smooth_px=params.smooth_px)

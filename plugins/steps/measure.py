@@ -24,8 +24,12 @@ class View(Model):
     camera: Annotated[str, DeviceRef(Camera)] | None = Field(
         None, description="The camera device these points are on (the image vector is drawn on it)."
     )
-    from_px: Pixel = Field(description="Image of the start point (u, v), px (the sphere centre, the tip-side point).")
-    to_px: Pixel = Field(description="Image of the end point (u, v), px (the hole centre, the body-side point).")
+    from_px: Pixel = Field(
+        description="Image of the start point (u, v), px (the sphere centre, the tip-side point)."
+    )
+    to_px: Pixel = Field(
+        description="Image of the end point (u, v), px (the hole centre, the body-side point)."
+    )
     sigma_px: float | None = Field(
         None, ge=0, description="1-sigma error per coordinate of each point, px; default the step's."
     )
@@ -35,7 +39,9 @@ class MeasureParams(Model):
     cameras: dict[str, View] = Field(
         description="Exactly two cameras, by their names in the calibration file, each with its image vector."
     )
-    name: str = Field("vector", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="Name in the record (/world/NAME).")
+    name: str = Field(
+        "vector", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="Name in the record (/world/NAME)."
+    )
     sigma_px: float = Field(0.1, ge=0, description="Default 1-sigma point error per coordinate, px.")
     min_plane_angle_deg: float = Field(
         5.0, gt=0, lt=90, description="Refuse a measurement whose two planes are closer than this."
@@ -46,13 +52,19 @@ class MeasureParams(Model):
     @model_validator(mode="after")
     def _two(self) -> MeasureParams:
         if len(self.cameras) != 2:
-            raise ValueError(f"measure needs exactly two cameras, got {len(self.cameras)}: {sorted(self.cameras)}")
+            raise ValueError(
+                f"measure needs exactly two cameras, got {len(self.cameras)}: {sorted(self.cameras)}"
+            )
         return self
 
 
 class MeasureOutputs(Model):
-    vector: Vec3 = Field(description="Unit direction in the manipulator frame, oriented by the sign convention.")
-    uncertainty_deg: float = Field(description="1-sigma (RMS) angular uncertainty from the point errors, deg.")
+    vector: Vec3 = Field(
+        description="Unit direction in the manipulator frame, oriented by the sign convention."
+    )
+    uncertainty_deg: float = Field(
+        description="1-sigma (RMS) angular uncertainty from the point errors, deg."
+    )
     plane_angle_deg: float = Field(description="Angle between the two cameras' planes, deg.")
     normals: dict[str, Vec3] = Field(description="Plane normal per camera (Eqs. 2 and 4).")
     image_vectors_px: dict[str, Pixel] = Field(description="Image vector per camera, px.")
@@ -94,7 +106,9 @@ def measure(ctx: StepContext, params: MeasureParams) -> MeasureOutputs:
 
 class PredictParams(Model):
     calibration: str = Field(description="The camera's name in the calibration file.")
-    reference_um: float = Field(description="Stage position that focuses on the reference point (the sphere centre).")
+    reference_um: float = Field(
+        description="Stage position that focuses on the reference point (the sphere centre)."
+    )
     distance_um: float = Field(gt=0, description="Distance of the point from the reference point, um.")
     vector: Vec3 | None = Field(None, description="Direction from the reference point to the point (M).")
     point_px: Pixel | None = Field(
@@ -136,7 +150,8 @@ def predict_focus(ctx: StepContext, params: PredictParams) -> PredictOutputs:
         v = np.asarray(params.vector, dtype=float)
         depth = params.distance_um * float(cam.a @ (v / np.linalg.norm(v)))
     else:
-        w = cam.image_to_world(np.subtract(params.point_px, params.reference_px or (0.0, 0.0)))
+        point = params.point_px or (0.0, 0.0)  # the validator made sure both are given
+        w = cam.image_to_world(np.subtract(point, params.reference_px or (0.0, 0.0)))
         rho = float(np.linalg.norm(w))
         if rho > params.distance_um:
             raise MeasurementError(

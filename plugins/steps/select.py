@@ -83,10 +83,14 @@ class SelectOutputs(Model):
     points_px: list[Pixel] = Field(description="The points (u, v), px.")
     count: int = Field(description="How many points.")
     label: str = Field(description="What they belong to.")
-    center_px: Pixel | None = Field(None, description="The detector's own centre estimate (sphere_edge, hole).")
+    center_px: Pixel | None = Field(
+        None, description="The detector's own centre estimate (sphere_edge, hole)."
+    )
     first_px: Pixel | None = Field(None, description="tube: the point nearest the tip.")
     last_px: Pixel | None = Field(None, description="tube: the point farthest from the tip.")
-    direction_px: Pixel | None = Field(None, description="tube: unit image direction from the tip to the body.")
+    direction_px: Pixel | None = Field(
+        None, description="tube: unit image direction from the tip to the body."
+    )
     frames: int = Field(description="Frames grabbed.")
 
 
@@ -142,7 +146,9 @@ def _circle(c: Any) -> tuple[tuple[float, float], float] | None:
     return None if c is None else ((float(c.center_px[0]), float(c.center_px[1])), float(c.radius_px))
 
 
-def _sphere(ctx: StepContext, params: SelectParams, camera: Camera, scale: Pixel, label: str) -> SelectOutputs:
+def _sphere(
+    ctx: StepContext, params: SelectParams, camera: Camera, scale: Pixel, label: str
+) -> SelectOutputs:
     from microalign.plugins.vision.sphere import find_sphere_edge
 
     image = _grab(ctx, params, camera)
@@ -159,7 +165,9 @@ def _sphere(ctx: StepContext, params: SelectParams, camera: Camera, scale: Pixel
     )
 
 
-def _hole_position(ctx: StepContext, params: SelectParams, image: Any, scale: Pixel, label: str) -> SelectOutputs:
+def _hole_position(
+    ctx: StepContext, params: SelectParams, image: Any, scale: Pixel, label: str
+) -> SelectOutputs:
     from microalign.plugins.vision.hole import locate_hole
 
     region = params.region
@@ -276,11 +284,13 @@ def _tube(
             break
         home = stage.position_um()
         extra = [min(positions) - spacing, max(positions) + spacing]
-        more, at = _stack(ctx, params, camera, stage, [e - home for e in extra])
-        for image, z in zip(more, at, strict=True):
+        more, more_at = _stack(ctx, params, camera, stage, [e - home for e in extra])
+        for image, z in zip(more, more_at, strict=True):
             detect(image, z)
-        positions = positions + at
-        ctx.log.text(f"{ctx.step.id}: the sweep found the tube sharp in {len(found)} frames; sweeping on", "debug")
+        positions = positions + more_at
+        ctx.log.text(
+            f"{ctx.step.id}: the sweep found the tube sharp in {len(found)} frames; sweeping on", "debug"
+        )
     if len(found) < 2:
         raise MeasurementError(
             f"tube: a sharp stretch was found in {len(found)} of {len(positions)} frames, two are needed "
@@ -289,8 +299,10 @@ def _tube(
     for f in failures:
         ctx.log.text(f"{ctx.step.id}: no sharp stretch at {f}", "debug")
     # One centreline for all frames: every sharp-stretch centre is moved onto it.
+    # Blurred rows' midpoints are 10-100 times less precise than the sharp ones: weight them.
     mids = np.concatenate([t.midpoints_px for t in found])
-    line = fit_line(mids * np.array(scale))
+    sigma = np.concatenate([t.midpoint_sigma_px for t in found])
+    line = fit_line(mids * np.array(scale), weights=1.0 / np.maximum(sigma, 1e-3) ** 2)
     p0 = np.array(line.point)
     d = np.array(line.direction)
     heading = np.mean([t.direction_px for t in found], axis=0) * np.array(scale)

@@ -382,7 +382,11 @@ def _result(
             f"the focus curve is flat: its highest frame is only {100 * rise:.1f} % above its lowest "
             "(this measure sees no change of focus in this region)"
         )
-    elif how == "best-sample" and best in (samples[0].position_um, max(s.position_um for s in samples), min(s.position_um for s in samples)):
+    elif how == "best-sample" and best in (
+        samples[0].position_um,
+        max(s.position_um for s in samples),
+        min(s.position_um for s in samples),
+    ):
         message = f"the sharpest frame is at the end of the range ({best:.2f} um): widen or move the range"
     elif how != "edge-model":
         end = min(best - lo, hi - best)

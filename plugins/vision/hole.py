@@ -104,8 +104,7 @@ def locate_hole(
     count, labels, stats, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8), connectivity=8)
     best, best_score = 0, 0.0
     for k in range(1, count):
-        bw, bh, area = stats[k, cv2.CC_STAT_WIDTH], stats[k, cv2.CC_STAT_HEIGHT], stats[k, cv2.CC_STAT_AREA]
-        extent = max(bw, bh)
+        extent = max(stats[k, cv2.CC_STAT_WIDTH], stats[k, cv2.CC_STAT_HEIGHT])
         if not 0.4 * size_px <= extent <= 2.5 * size_px:
             continue
         score = float(dog[labels == k].sum())
@@ -146,7 +145,11 @@ def find_hole_rim(
     r_um = hole_diameter_um / 2
     if rough_center_px is None:
         rough_center_px, _ = locate_hole(
-            frames[len(frames) // 2], scale_um_per_px=scale_um_per_px, hole_diameter_um=hole_diameter_um, roi=roi, within=within
+            frames[len(frames) // 2],
+            scale_um_per_px=scale_um_per_px,
+            hole_diameter_um=hole_diameter_um,
+            roi=roi,
+            within=within,
         )
     # Work on a crop around the hole: everything below samples within 2.5 radii of it.
     h, w = frames[0].shape
@@ -182,7 +185,12 @@ def find_hole_rim(
         prof = stack[k_frame, np.arange(rays)]
         contrast = np.where(core, depth[k_frame, np.arange(rays)], -np.inf).max(axis=1)
         s_fit = fit_line_profiles(offsets, prof, offsets[np.argmin(np.where(core, prof, np.inf), axis=1)])
-        good = inside & np.isfinite(s_fit) & (contrast > 0.05) & (np.abs(np.nan_to_num(s_fit, nan=9.0)) <= window)
+        good = (
+            inside
+            & np.isfinite(s_fit)
+            & (contrast > 0.05)
+            & (np.abs(np.nan_to_num(s_fit, nan=9.0)) <= window)
+        )
         pts_um = centre + direction * (s_expect + np.nan_to_num(s_fit))[:, None]
         if np.count_nonzero(good) < 12:
             raise MeasurementError(
@@ -252,9 +260,9 @@ def fit_line_profiles(s: F64, profiles: F64, s_start: F64, iterations: int = 6, 
 def _erf(x: F64) -> F64:
     """Error function (Abramowitz-Stegun 7.1.26, absolute error < 1.5e-7)."""
     t = 1.0 / (1.0 + 0.3275911 * np.abs(x))
-    y = 1.0 - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t * np.exp(
-        -x * x
-    )
+    y = 1.0 - (
+        ((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592
+    ) * t * np.exp(-x * x)
     return np.asarray(np.sign(x) * y, dtype=float)
 
 
@@ -320,7 +328,9 @@ def _sharpness(img: NDArray[np.float32]) -> float:
     return float(cv2.Laplacian(cv2.GaussianBlur(img, (0, 0), 1.0), cv2.CV_32F).var())
 
 
-def _sample_stack(imgs: Sequence[NDArray[np.float32]], fan: Rays) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+def _sample_stack(
+    imgs: Sequence[NDArray[np.float32]], fan: Rays
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     grid = fan.grid_px()
     samples = [sample_rays(img, fan, grid) for img in imgs]
     return np.stack([s for s, _ in samples]), samples[0][1]
@@ -358,7 +368,7 @@ def _robust_ellipse(pts: F64, r_um: float) -> Ellipse:
     keep = np.abs(res) < max(3 * _mad(res), 0.15)
     if keep.sum() >= 6:
         e = _ellipse(pts[keep])
-    (a, b) = e[1]
+    a = e[1][0]
     if not 0.3 * r_um < a < 2 * r_um:
         raise MeasurementError(
             f"hole: the rim found has a half-axis of {a:.1f} um, not near the hole's radius {r_um:g} um"
@@ -385,7 +395,9 @@ def _ellipse_radius(e: Ellipse, theta: F64) -> F64:
 def _ellipse_residual(e: Ellipse, pts: F64) -> F64:
     """Radial distance (um) of each point from the ellipse (positive outside)."""
     d = pts - np.array(e[0])
-    return np.asarray(np.hypot(d[:, 0], d[:, 1]) - _ellipse_radius(e, np.arctan2(d[:, 1], d[:, 0])), dtype=float)
+    return np.asarray(
+        np.hypot(d[:, 0], d[:, 1]) - _ellipse_radius(e, np.arctan2(d[:, 1], d[:, 0])), dtype=float
+    )
 
 
 def _mad(x: F64) -> float:

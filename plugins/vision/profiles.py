@@ -64,7 +64,9 @@ def sample_rays(
     ``grid`` is ``rays.grid_px()`` when already computed (sampling a stack of frames)."""
     mu, mv = grid or rays.grid_px()
     h, w = image.shape
-    inside = (mu.min(axis=1) >= 2) & (mv.min(axis=1) >= 2) & (mu.max(axis=1) <= w - 3) & (mv.max(axis=1) <= h - 3)
+    inside = (
+        (mu.min(axis=1) >= 2) & (mv.min(axis=1) >= 2) & (mu.max(axis=1) <= w - 3) & (mv.max(axis=1) <= h - 3)
+    )
     values = cv2.remap(image, mu, mv, interpolation=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
     return values.astype(np.float64), inside
 

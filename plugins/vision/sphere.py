@@ -167,7 +167,10 @@ def _refine(
     high = np.median(values[:, outside], axis=1)
     low = values[:, band].min(axis=1)
     crossing = np.array(
-        [half_level_crossing(offsets, values[k], high[k], low[k]) if ok else np.nan for k, ok in enumerate(inside)]
+        [
+            half_level_crossing(offsets, values[k], high[k], low[k]) if ok else np.nan
+            for k, ok in enumerate(inside)
+        ]
     )
     # Second pass: the levels as medians beside the first crossing. The minimum of a noisy band
     # lies below its floor, which would pull every crossing into the band.
@@ -178,7 +181,10 @@ def _refine(
         low2, high2 = np.nanmedian(floor, axis=1), np.nanmedian(level, axis=1)
     redo = np.isfinite(crossing) & np.isfinite(low2) & np.isfinite(high2)
     crossing = np.array(
-        [half_level_crossing(offsets, values[k], high2[k], low2[k]) if redo[k] else np.nan for k in range(len(theta))]
+        [
+            half_level_crossing(offsets, values[k], high2[k], low2[k]) if redo[k] else np.nan
+            for k in range(len(theta))
+        ]
     )
     high, low = np.where(redo, high2, high), np.where(redo, low2, low)
     good = inside & redo & (high - low >= min_contrast) & (crossing >= -3.0) & (crossing <= 4.0)

@@ -8,16 +8,19 @@ the axis, but symmetrically across it, so every cross-section is mirror-symmetri
 Method. (1) Coarse, on a frame downsampled to ~7 px per tube radius: a wall-pair response (darkness
 rising ``R_o`` on one side of a pixel and falling ``R_o`` on the other, best of 12 directions) marks
 the band's middle and ignores ramps such as a blurred sphere edge; the largest elongated blob gives
-a first line. (2) Three passes: cross-sections perpendicular (in um) to the current line, one per
-~1 px along it across the whole roi, sampled every 0.5 px by bicubic interpolation over
-``+-3 R_o`` and normalised by a straight background through their ends; the mirror-symmetry centre
-of each (peak of its autoconvolution, parabola-refined); a weighted straight line through the
-centres over the whole visible length (variance ~ kappa / sharpness, kappa from nearby residuals;
-4-sigma outliers dropped). (3) The sharpness of each cross-section (gradient energy of a template
-averaged over +-5 rows) along the axis; the centre of the sharp stretch is the midpoint of the
-half-height crossings of its peak, projected onto the fitted line. ``offset_sigma_px`` and
-``angle_sigma_deg`` come from the residuals (leverage-corrected, correlations between neighbouring
-rows summed); on the simulator they agree with the actual scatter within about 25 %.
+a first line. (2) Two passes (the first every 2 px along, searching widely): cross-sections
+perpendicular (in um) to the current line, one per ~1 px along it across the whole roi, sampled every
+0.5 px by bicubic interpolation over ``+-3 R_o`` and normalised by a straight background through
+their ends; the mirror-symmetry centre of each (peak of its autoconvolution, parabola-refined; blurred
+rows smoothed across by 0.05 R_o first); a weighted straight line through the centres over the whole
+visible length (variance ~ kappa / sharpness, kappa from nearby residuals; 4-sigma outliers dropped).
+(3) The sharpness of each row (gradient energy of a template averaged over +-5 rows and mirrored)
+along the axis; the centre of the sharp stretch is the midpoint of the half-height crossings of its
+peak, projected onto the fitted line. The tip is where the row's integrated darkness reaches half its
+plateau. ``offset_sigma_px`` and ``angle_sigma_deg`` come from the residuals (leverage-corrected,
+correlations between neighbouring rows summed, never below the weights' own); on the simulator they
+agree with the actual scatter within about 25 %. The outer wall edges (gradient peaks) sit ~0.06 um
+outside the silhouettes, pushed out by the wall's inner edge 1.2 um away: ``width`` reads ~0.1 um wide.
 
 Conventions: images ``(H, W)``, rows ``v``, columns ``u``; pixel centres at integers, ``(0, 0)`` the
 top-left pixel's centre. Pixels need not be square: geometry is done in um (``x = u k_x``,
@@ -49,30 +52,20 @@ _LAGS = 12
 class TubeObservation:
     """One frame's tube; points ``(u, v)`` px, along-axis positions px from the tip towards the body."""
 
-    point_px: tuple[float, float]
-    """Centre of the sharp stretch, on the fitted centreline."""
-    direction_px: tuple[float, float]
-    """Unit ``(du, dv)`` along the centreline, from the tip towards the body."""
-    centreline_point_px: tuple[float, float]
-    """Weighted centroid of the midpoints used, on the fitted centreline."""
-    tip_px: tuple[float, float] | None
-    """Where the band's darkness falls to half, on the centreline; None if no tip is in the roi."""
-    wall_points_px: F64
-    """``(N, 2)``: sub-pixel outer wall edges (both walls) of the cross-sections in the sharp stretch."""
-    midpoints_px: F64
-    """``(M, 2)``: mirror-symmetry centres of the cross-sections the centreline was fitted to."""
-    sharpness_profile: F64
-    """``(K, 2)``: (position along the axis, px; gradient energy of the cross-section, 1/um)."""
-    width_px: float
-    """Outer width (between the outer wall edges, sharp stretch, median) perpendicular to the line."""
+    point_px: tuple[float, float]  # centre of the sharp stretch, on the fitted centreline
+    direction_px: tuple[float, float]  # unit (du, dv) along the centreline, tip -> body
+    centreline_point_px: tuple[float, float]  # weighted centroid of the midpoints, on the centreline
+    tip_px: tuple[float, float] | None  # where the band's darkness is half, on the line; None: unseen
+    wall_points_px: F64  # (N, 2) sub-pixel outer edges of both walls, rows of the sharp stretch
+    midpoints_px: F64  # (M, 2) mirror-symmetry centres of the rows the centreline was fitted to
+    midpoint_sigma_px: F64  # (M,) their 1-sigma across the line: weight them (blurred ones are poor)
+    sharpness_profile: F64  # (K, 2) (along-axis position px, gradient energy of the row 1/um)
+    width_px: float  # outer width (median over the sharp stretch) perpendicular to the line
     width_um: float
-    offset_sigma_px: float
-    """1-sigma of ``point_px`` perpendicular to the centreline."""
+    offset_sigma_px: float  # 1-sigma of point_px perpendicular to the centreline
     angle_sigma_deg: float
-    sharp_extent_px: tuple[float, float]
-    """Along-axis interval where the sharpness exceeds half its peak height."""
-    rms_px: float
-    """Weighted rms of the midpoints about the centreline, perpendicular."""
+    sharp_extent_px: tuple[float, float]  # along-axis interval where the sharpness exceeds half height
+    rms_px: float  # weighted rms of the midpoints about the centreline
 
 
 @dataclass(frozen=True)
@@ -84,10 +77,6 @@ class _Geom:
 
     def px(self, xy: F64) -> F64:
         out: F64 = np.asarray(xy, dtype=np.float64) / np.array([self.kx, self.ky])
-        return out
-
-    def um(self, uv: F64) -> F64:
-        out: F64 = np.asarray(uv, dtype=np.float64) * np.array([self.kx, self.ky])
         return out
 
 
@@ -165,10 +154,10 @@ def _coarse_axis(img: F32, geom: _Geom, radius: float) -> tuple[F64, F64]:
         raise _no_tube(
             geom, f"no pair of dark walls {2 * r_px:.0f} px apart (strongest {peak:.4f}/um, need 0.002)"
         )
-    n, labels = cv2.connectedComponents((resp >= 0.35 * resp.max()).astype(np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((resp >= 0.35 * resp.max()).astype(np.uint8))
     best: tuple[float, F64, F64] | None = None
     biggest = (0.0, 0.0)
-    for lab in range(1, n):
+    for lab in (lab for lab in range(1, n) if stats[lab, cv2.CC_STAT_AREA] >= 2 * rc):
         vi, ui = np.nonzero(labels == lab)
         w = resp[vi, ui].astype(np.float64)
         pts = np.column_stack([uc[ui], vc[vi]])
@@ -185,8 +174,8 @@ def _coarse_axis(img: F32, geom: _Geom, radius: float) -> tuple[F64, F64]:
             f"the wall-pair features are not a band at least {4 * r_px:.0f} px long, at most {4 * r_px:.0f} "
             f"px wide and 2.5 times longer than wide (largest: {biggest[0]:.0f} x {biggest[1]:.0f} px)",
         )
-    t = geom.um(best[2])
-    return geom.um(best[1]), t / np.linalg.norm(t)
+    k = np.array([geom.kx, geom.ky])
+    return best[1] * k, best[2] * k / np.linalg.norm(best[2] * k)
 
 
 class _Strip:
@@ -225,8 +214,9 @@ class _Strip:
         crisp = self.valid & (self.sharp >= 0.3 * self.sharp[self.valid].max(initial=0.0))
         blurred = self.valid & ~crisp  # smoothed across a little first: less noise, same symmetry
         self.c[crisp] = _symmetry_centre(self.dark[crisp], self.h, search)
-        soft = cv2.GaussianBlur(self.dark[blurred], (0, 0), sigmaX=0.05 * radius / self.h, sigmaY=1e-6)
-        self.c[blurred] = _symmetry_centre(soft, self.h, search)
+        if blurred.any():  # none when every valid row is crisp (or none is valid)
+            soft = cv2.GaussianBlur(self.dark[blurred], (0, 0), sigmaX=0.05 * radius / self.h, sigmaY=1e-6)
+            self.c[blurred] = _symmetry_centre(soft, self.h, search)
         # the rows on the tube: the longest valid run at least 0.3 of the typical darkness
         self.level = float(np.quantile(self.mass[self.valid], 0.8)) if self.valid.any() else 0.0
         on = self.valid & (self.mass >= 0.3 * self.level)
@@ -243,6 +233,8 @@ class _Strip:
         sel = np.zeros(len(self.s), bool)
         sel[self.a : self.b] = True
         sel &= (self.mass >= 0.5 * self.level) & np.isfinite(self.c)
+        if sel.sum() < 10:
+            raise _no_tube(self.geom, f"only {sel.sum()} cross-sections of the band are dark enough to use")
         s, c = self.s, np.where(sel, self.c, 0.0)
         info = np.maximum(self.sharp, 1e-12)
         w, inl = np.where(sel, info, 0.0), sel.copy()
@@ -291,11 +283,7 @@ class _Strip:
                 f"tube: no tip visible in the roi {box} (the band runs out of it at both ends) "
                 "and no direction_hint given to orient it"
             )
-        sign = (
-            (1 if ends[0] else -1)
-            if any(ends)
-            else (1 if float(geom.px(self.t) @ np.asarray(hint)) >= 0 else -1)
-        )
+        sign = 1 if (ends[0] if any(ends) else float(geom.px(self.t) @ np.asarray(hint)) >= 0) else -1
         order = np.arange(self.a, self.b)[::sign]
         mass = self.mass[order]
         s_tip = None
@@ -327,7 +315,7 @@ class _Strip:
         mids = self.p + self.s[:, None] * self.t + np.nan_to_num(self.c)[:, None] * self.nrm
         centroid = on_line((self.w[:, None] * mids).sum(0) / self.w.sum())
         rows = order[(along >= extent[0]) & (along <= extent[1])]
-        soft = cv2.GaussianBlur(self.dark, (0, 0), sigmaX=2.0, sigmaY=1.5)[rows].astype(np.float64)
+        soft = cv2.GaussianBlur(self.dark, (0, 0), sigmaX=1.0, sigmaY=1.5)[rows].astype(np.float64)
         left, right = _outer_edges((soft[:, 2:] - soft[:, :-2]) / (2 * self.h), self.x[1:-1])
         base = self.p + self.s[rows, None] * self.t
         walls = np.vstack([base + left[:, None] * self.nrm, base + right[:, None] * self.nrm])
@@ -340,6 +328,7 @@ class _Strip:
             tip_px=None if s_tip is None else _pair(geom.px(on_line(self.p + s_tip * self.t))),
             wall_points_px=geom.px(walls),
             midpoints_px=geom.px(mids[self.inl]),
+            midpoint_sigma_px=perp / np.sqrt(self.w[self.inl]),
             sharpness_profile=np.column_stack([along * px_per_um, self.sharp[order]]),
             width_px=width_um * perp,
             width_um=width_um,
