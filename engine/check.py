@@ -11,9 +11,10 @@ errors. The result, a :class:`Compiled` recipe, is what the runner runs.
 from __future__ import annotations
 
 import difflib
+import functools
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
@@ -369,7 +370,7 @@ class _Checker:
                 out.append(compiled)
             kind = self.reg.steps.get(item.use)
             scope[item.id] = (
-                SchemaNode(kind.outputs.model_json_schema(mode="serialization")) if kind else UNKNOWN
+                SchemaNode(_json_schema(kind.outputs, "serialization")) if kind else UNKNOWN
             )
         return tuple(out)
 
@@ -389,7 +390,7 @@ class _Checker:
             )
             self.check_templates(templates, scope, item.id)
             return None
-        params_schema = SchemaNode(kind.params.model_json_schema())
+        params_schema = SchemaNode(_json_schema(kind.params, "validation"))
 
         def expected_at(path: Path_) -> SchemaNode | None:
             node: SchemaNode | None = params_schema
@@ -439,6 +440,13 @@ class _Checker:
                     )
             if isinstance(item, RepeatItem):
                 self.collect_ids(list(item.repeat.steps), (*p, "repeat", "steps"))
+
+
+@functools.lru_cache(maxsize=512)
+def _json_schema(model: type[BaseModel], mode: Literal["validation", "serialization"]) -> dict[str, Any]:
+    """A model's JSON Schema, built once per model: a recipe uses each step type many times, and
+    building a schema costs milliseconds. Callers must not modify it."""
+    return model.model_json_schema(mode=mode)
 
 
 def _skip_within(base: Path_, dynamic: set[Path_]) -> Callable[[Path_], bool]:
