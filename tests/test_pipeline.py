@@ -91,3 +91,22 @@ def test_the_recipe_reports_the_papers_rule_beside_the_exact_solution(plugins, t
     assert plan["stacking"] == "Rx.Ry"
     assert plan["residual_small_deg"] == pytest.approx(0.032, abs=0.005)
     assert plan["residual_exact_deg"] < 1e-6
+
+
+def test_the_loop_keeps_correcting_while_outside_the_tolerance(plugins, tmp_path) -> None:
+    """With a tolerance below what can be measured the loop runs to its limit: every extra
+    correction must keep the hole on the tube, not wander off."""
+    summary = run(plugins, "align_tube_to_hole.yaml", tmp_path, *PAPER.sets(), "vars.tolerance_deg=0.0001")
+    out, truth = summary["outputs"], summary["truth"]
+    assert out["iterations"] == 3
+    assert summary["outputs"]["final_angle_deg"] > 0.0001
+    assert truth["hole_tube_angle_deg"] <= 0.05
+    loop = [e for e in _events(summary) if e.get("event") == "repeat_finished"]
+    assert loop and loop[-1]["converged"] is False
+
+
+def _events(summary) -> list[dict]:
+    import json
+
+    path = Path(summary["run_dir"]) / "events.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()]

@@ -251,3 +251,73 @@ def test_a_bad_points_file_is_named_with_its_line(tmp_path, plugins, content, me
     assert result.status == "failed"
     assert message in error(result)
     assert "Traceback" not in error(result)
+
+
+def test_predict_focus_from_a_direction_and_from_an_image_position(tmp_path, plugins) -> None:
+    from microalign.devices.sim.params import PAPER_ROTATIONS, nearest_rotation
+
+    a = nearest_rotation(PAPER_ROTATIONS["L"], "L")[:, 2]
+    body = """
+    steps:
+      - {id: along, use: predict_focus, with: {calibration: L, reference_um: 10, vector: [0, 0, 2], distance_um: 100}}
+      - {id: seen, use: predict_focus, with: {calibration: L, reference_um: 10, point_px: [300, 400], reference_px: [0, 0], distance_um: 250}}
+      - {id: near, use: predict_focus, with: {calibration: L, reference_um: 10, point_px: [300, 400], reference_px: [0, 0], distance_um: 250, side: near}}
+    """
+    result = run(tmp_path, plugins, body)
+    assert result.status == "succeeded", error(result)
+    steps = result.summary["steps"]
+    assert steps["along"]["focus_um"] == pytest.approx(10 + 100 * a[2], abs=1e-9)
+    rho = math.hypot(300 * 0.310, 400 * 0.313)
+    assert steps["seen"]["depth_um"] == pytest.approx(math.sqrt(250**2 - rho**2), abs=1e-9)
+    assert steps["near"]["depth_um"] == pytest.approx(-steps["seen"]["depth_um"])
+
+
+def test_predict_focus_refuses_a_point_off_the_sphere(tmp_path, plugins) -> None:
+    body = """
+    steps:
+      - {id: seen, use: predict_focus, with: {calibration: L, reference_um: 0, point_px: [900, 0], reference_px: [0, 0], distance_um: 250}}
+    """
+    result = run(tmp_path, plugins, body)
+    assert result.status == "failed"
+    assert "the point's image lies 279.0 um from the reference's, farther than distance_um 250" in error(
+        result
+    )
+
+
+def test_a_region_that_selects_nothing_is_refused(tmp_path, plugins) -> None:
+    body = """
+    devices:
+      bench: {use: sim.bench}
+      cam: {use: sim.camera, with: {camera: L}}
+      stage: {use: sim.focus_stage, with: {camera: L}}
+    steps:
+      - id: sharp
+        use: focus
+        with: {camera: cam, stage: stage, region: {inside: {center_px: [-500, -500], radius_px: 10}}}
+    """
+    result = run(tmp_path, plugins, body)
+    assert result.status == "failed"
+    assert (
+        "the region {'inside': {'center_px': (-500.0, -500.0), 'radius_px': 10.0}} selects no pixel"
+        in error(result)
+    )
+    assert result.summary["truth"]["cameras"]["L"]["frames"] == 0
+
+
+def test_focus_lands_on_the_equator(tmp_path, plugins) -> None:
+    body = """
+    devices:
+      bench: {use: sim.bench, with: {cameras: {L: {focus_initial_um: 60}}}}
+      cam: {use: sim.camera, with: {camera: L}}
+      stage: {use: sim.focus_stage, with: {camera: L}}
+    steps:
+      - {id: sharp, use: focus, with: {camera: cam, stage: stage, range_um: 100}}
+    """
+    result = run(tmp_path, plugins, body)
+    assert result.status == "succeeded", error(result)
+    out = result.summary["steps"]["sharp"]
+    truth = result.summary["truth"]
+    assert out["frames"] <= 12 and len(out["curve_um"]) == out["frames"]
+    # within a tenth of the depth of field of the truth, and the stage left there
+    assert abs(out["best_um"] - truth["cameras"]["L"]["focus_equator_um"]) <= 0.1 * truth["depth_of_field_um"]
+    assert truth["cameras"]["L"]["focus_um"] == pytest.approx(out["best_um"])
