@@ -161,34 +161,31 @@ def test_measure_recovers_a_direction_from_its_exact_projections(tmp_path, plugi
     assert angle(mr["vector"], -true) < 1e-6
 
 
-def test_measure_refuses_cameras_that_disagree(tmp_path, plugins) -> None:
-    body = """
+@pytest.mark.parametrize(
+    ("second", "message"),
+    [
+        ("R: {from_px: [0, 0], to_px: [12, 660]}", "the two cameras disagree on the orientation"),
+        ("R: {from_px: [3, 4], to_px: [3, 4]}", "camera 'R': the image vector (0, 0) px is 0 px long"),
+        (
+            "top: {from_px: [0, 0], to_px: [12, 660]}",
+            f"the calibration file {PAPER} has no camera 'top' (it has: L, R)",
+        ),
+    ],
+    ids=["cameras-disagree", "zero-image-vector", "unknown-camera"],
+)
+def test_measure_refuses_bad_image_vectors(tmp_path, plugins, second, message) -> None:
+    body = f"""
     steps:
       - id: m
         use: measure
         with:
           cameras:
-            L: {from_px: [0, 0], to_px: [16, -623]}
-            R: {from_px: [0, 0], to_px: [12, 660]}
+            L: {{from_px: [0, 0], to_px: [16, -623]}}
+            {second}
     """
     result = run(tmp_path, plugins, body)
     assert result.status == "failed"
-    assert "the two cameras disagree on the orientation" in error(result)
-
-
-def test_measure_names_a_camera_missing_from_the_calibration(tmp_path, plugins) -> None:
-    body = """
-    steps:
-      - id: m
-        use: measure
-        with:
-          cameras:
-            L: {from_px: [0, 0], to_px: [16, -623]}
-            top: {from_px: [0, 0], to_px: [12, 660]}
-    """
-    result = run(tmp_path, plugins, body)
-    assert result.status == "failed"
-    assert f"the calibration file {PAPER} has no camera 'top' (it has: L, R)" in error(result)
+    assert message in error(result)
 
 
 def test_fit_with_too_few_or_degenerate_points_is_a_clear_error(tmp_path, plugins) -> None:

@@ -107,15 +107,14 @@ def select(ctx: StepContext, params: SelectParams) -> SelectOutputs:
     if params.detector == "sphere_edge":
         return _sphere(ctx, params, camera, scale, label)
     stage = ctx.device(params.stage or "", FocusStage)
-    offsets = params.stack_um or DEFAULT_STACKS[params.detector]
-    if params.center_um is not None:
-        offsets = [params.center_um - stage.position_um() + off for off in offsets]
-    frames, positions = _stack(ctx, params, camera, stage, offsets)
+    centre = stage.position_um() if params.center_um is None else params.center_um
+    stack = _Stack(ctx, params, camera, stage)
+    stack.take([centre + off for off in params.stack_um or DEFAULT_STACKS[params.detector]])
     if params.detector == "hole_position":
-        return _hole_position(ctx, params, frames[0], scale, label)
+        return _hole_position(ctx, params, stack.frames[0], scale, label)
     if params.detector == "hole":
-        return _hole(ctx, params, camera, stage, frames, positions, scale, label)
-    return _tube(ctx, params, camera, stage, frames, positions, scale, label)
+        return _hole(ctx, params, stack, scale, label)
+    return _tube(ctx, params, stack, scale, label)
 
 
 def _grab(ctx: StepContext, params: SelectParams, camera: Camera, meta: dict[str, Any] | None = None) -> Any:
@@ -124,22 +123,38 @@ def _grab(ctx: StepContext, params: SelectParams, camera: Camera, meta: dict[str
     return frame.image
 
 
-def _stack(
-    ctx: StepContext, params: SelectParams, camera: Camera, stage: FocusStage, offsets: list[float]
-) -> tuple[list[Any], list[float]]:
-    """Frames at ``offsets`` from the stage's position; the stage is put back."""
-    home = stage.position_um()
-    frames, positions = [], []
-    try:
-        for off in offsets:
-            ctx.check_cancelled()
-            stage.move_to(home + off)
-            at = stage.position_um()
-            frames.append(_grab(ctx, params, camera, {"focus_um": at}))
-            positions.append(at)
-    finally:
-        stage.move_to(home)
-    return frames, positions
+class _Stack:
+    """Frames of one camera at several focus stage positions, in the order taken; the stage
+    goes back to where it was after each batch."""
+
+    def __init__(self, ctx: StepContext, params: SelectParams, camera: Camera, stage: FocusStage) -> None:
+        self.ctx, self.params, self.camera, self.stage = ctx, params, camera, stage
+        self.frames: list[Any] = []
+        self.positions: list[float] = []
+
+    def take(self, positions_um: list[float]) -> tuple[list[Any], list[float]]:
+        """Grab a frame at each absolute position; the new frames and where they were taken."""
+        home = self.stage.position_um()
+        frames, at = [], []
+        try:
+            for z in positions_um:
+                self.ctx.check_cancelled()
+                self.stage.move_to(z)
+                reading = self.stage.position_um()
+                frames.append(_grab(self.ctx, self.params, self.camera, {"focus_um": reading}))
+                at.append(reading)
+        finally:
+            self.stage.move_to(home)
+        self.frames += frames
+        self.positions += at
+        return frames, at
+
+    def beyond(self, low: bool, high: bool, count: int) -> list[float]:
+        """``count`` positions past the lowest and/or highest, at the stack's own spacing."""
+        lo, hi = min(self.positions), max(self.positions)
+        spacing = (hi - lo) / max(len(self.positions) - 1, 1) or 5.0
+        out = [lo - spacing * k for k in range(1, count + 1)] if low else []
+        return out + ([hi + spacing * k for k in range(1, count + 1)] if high else [])
 
 
 def _circle(c: Any) -> tuple[tuple[float, float], float] | None:
@@ -182,23 +197,14 @@ def _hole_position(
     return SelectOutputs(points_px=[(u, v)], count=1, label=label, center_px=(u, v), frames=1)
 
 
-def _hole(
-    ctx: StepContext,
-    params: SelectParams,
-    camera: Camera,
-    stage: FocusStage,
-    frames: list[Any],
-    positions: list[float],
-    scale: Pixel,
-    label: str,
-) -> SelectOutputs:
+def _hole(ctx: StepContext, params: SelectParams, stack: _Stack, scale: Pixel, label: str) -> SelectOutputs:
     from microalign.plugins.vision.hole import find_hole_rim
 
     region = params.region
 
     def detect(rough: Pixel | None) -> Any:
         return find_hole_rim(
-            frames,
+            stack.frames,
             scale_um_per_px=scale,
             hole_diameter_um=params.hole_diameter_um,
             rough_center_px=rough,
@@ -209,45 +215,30 @@ def _hole(
     rim = detect(None)
     # The rim spans its own depth: when many of its points are sharpest in the stack's first or
     # last frame, it goes on beyond that end. Extend the stack there (twice at most) and redo.
-    step_um = (max(positions) - min(positions)) / max(len(positions) - 1, 1) or 3.0
     for _ in range(2):
-        order = np.argsort(positions)
-        first = np.mean(rim.frame_index == order[0])
-        last = np.mean(rim.frame_index == order[-1])
-        extra = []
-        if first > 0.3:
-            extra += [min(positions) - step_um * k for k in (1, 2)]
-        if last > 0.3:
-            extra += [max(positions) + step_um * k for k in (1, 2)]
-        if not extra:
+        order = np.argsort(stack.positions)
+        low = bool(np.mean(rim.frame_index == order[0]) > 0.3)
+        high = bool(np.mean(rim.frame_index == order[-1]) > 0.3)
+        if not (low or high):
             break
-        home = stage.position_um()
-        more, at = _stack(ctx, params, camera, stage, [e - home for e in extra])
-        frames, positions = frames + more, positions + at
-        ctx.log.text(f"{ctx.step.id}: the rim reaches past the stack; {len(extra)} more frames", "debug")
+        stack.take(stack.beyond(low, high, 2))
+        ctx.log.text(
+            f"{ctx.step.id}: the rim reaches past the stack; {len(stack.frames)} frames now", "debug"
+        )
         rim = detect(rim.center_px)
     ctx.log.points(params.camera, label, rim.points_px, radius_px=1.0)
     ctx.log.ellipse(params.camera, f"{label}_detected", rim.center_px, rim.half_axes_px, rim.angle_deg)
-    ctx.log.text(f"{ctx.step.id}: {len(rim.points_px)} rim points from {len(frames)} frames")
+    ctx.log.text(f"{ctx.step.id}: {len(rim.points_px)} rim points from {len(stack.frames)} frames")
     return SelectOutputs(
         points_px=_pairs(rim.points_px),
         count=len(rim.points_px),
         label=label,
         center_px=rim.center_px,
-        frames=len(frames),
+        frames=len(stack.frames),
     )
 
 
-def _tube(
-    ctx: StepContext,
-    params: SelectParams,
-    camera: Camera,
-    stage: FocusStage,
-    frames: list[Any],
-    positions: list[float],
-    scale: Pixel,
-    label: str,
-) -> SelectOutputs:
+def _tube(ctx: StepContext, params: SelectParams, stack: _Stack, scale: Pixel, label: str) -> SelectOutputs:
     from microalign.plugins.vision.fit import fit_line
     from microalign.plugins.vision.tube import find_tube
 
@@ -255,7 +246,7 @@ def _tube(
     hint = None
     if region is not None and region.outside is not None:
         # The tube hangs away from the sphere: its body lies away from the disc it is kept out of.
-        h, w = frames[0].shape[:2]
+        h, w = stack.frames[0].shape[:2]
         away = np.array([(w - 1) / 2, (h - 1) / 2]) - np.array(region.outside.center_px)
         hint = (float(away[0]), float(away[1]))
     found, failures = [], []
@@ -275,25 +266,20 @@ def _tube(
         except MeasurementError as exc:
             failures.append(f"{at:.1f} um: {exc}")
 
-    for image, at in zip(frames, positions, strict=True):
+    for image, at in zip(stack.frames, stack.positions, strict=True):
         detect(image, at)
     # Too few frames with a sharp stretch in view: sweep on beyond both ends (twice at most).
-    spacing = (max(positions) - min(positions)) / max(len(positions) - 1, 1) or 20.0
     for _ in range(2):
         if len(found) >= 2:
             break
-        home = stage.position_um()
-        extra = [min(positions) - spacing, max(positions) + spacing]
-        more, more_at = _stack(ctx, params, camera, stage, [e - home for e in extra])
-        for image, z in zip(more, more_at, strict=True):
-            detect(image, z)
-        positions = positions + more_at
+        for image, at in zip(*stack.take(stack.beyond(True, True, 1)), strict=True):
+            detect(image, at)
         ctx.log.text(
             f"{ctx.step.id}: the sweep found the tube sharp in {len(found)} frames; sweeping on", "debug"
         )
     if len(found) < 2:
         raise MeasurementError(
-            f"tube: a sharp stretch was found in {len(found)} of {len(positions)} frames, two are needed "
+            f"tube: a sharp stretch was found in {len(found)} of {len(stack.frames)} frames, two are needed "
             "(" + "; ".join(failures) + ")"
         )
     for f in failures:
@@ -323,7 +309,7 @@ def _tube(
         first_px=pts[0],
         last_px=pts[-1],
         direction_px=(float(d_px[0]), float(d_px[1])),
-        frames=len(frames),
+        frames=len(stack.frames),
     )
 
 
