@@ -146,8 +146,11 @@ class StepContext:
         calibration_path: Path | None = None,
         deadline: float | None = None,
         cancelled: Callable[[], bool] = lambda: False,
+        run_dir: Path | None = None,
     ) -> None:
         self.step = step
+        self.run_dir = run_dir
+        """The run's record folder: where a step may write what it makes (a calibration file)."""
         self.clock = clock
         self.log = log
         self.recipe_dir = recipe_dir

@@ -231,6 +231,7 @@ class Runner:
             self.c.calibration,
             deadline,
             lambda: self.aborted,
+            self.info.run_dir,
         )
         self.record.event(
             "step_started", step=step.id, use=step.kind.name, seq=info.seq, iteration=list(iteration)

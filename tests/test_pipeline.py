@@ -61,8 +61,12 @@ def test_the_closed_loop_aligns_the_hole_with_the_tube(plugins, tmp_path, scene)
     assert out["initial_angle_deg"] == pytest.approx(angle(scene.hole, scene.tube), abs=0.05)
     assert out["final_angle_deg"] <= 0.05
     # the platform is where the last rotate step read it back
-    last = summary["steps"].get("returns") or summary["steps"]["turn"]
-    assert truth["platform_angles_deg"] == pytest.approx(last["angles_deg"], abs=1e-9)
+    rotated = [
+        e
+        for e in _events(summary)
+        if e.get("event") == "step_finished" and e["step"] in ("turn", "returns") and e["status"] == "ok"
+    ]
+    assert truth["platform_angles_deg"] == pytest.approx(rotated[-1]["outputs"]["angles_deg"], abs=1e-9)
 
 
 def test_measure_hole_on_an_oblique_hole(plugins, tmp_path) -> None:
