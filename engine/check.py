@@ -369,9 +369,7 @@ class _Checker:
             if compiled is not None:
                 out.append(compiled)
             kind = self.reg.steps.get(item.use)
-            scope[item.id] = (
-                SchemaNode(_json_schema(kind.outputs, "serialization")) if kind else UNKNOWN
-            )
+            scope[item.id] = SchemaNode(_json_schema(kind.outputs, "serialization")) if kind else UNKNOWN
         return tuple(out)
 
     def step(
