@@ -268,12 +268,12 @@ class BenchParams(_Model):
         "updated by what is given here, plus any others named.",
     )
 
-    @field_validator("cameras", mode="before")
+    @field_validator("cameras")
     @classmethod
-    def _keep_l_and_r(cls, value: object) -> object:
-        if isinstance(value, dict):
-            return {"L": {}, "R": {}, **value}
-        return value
+    def _keep_l_and_r(cls, value: dict[str, CameraParams]) -> dict[str, CameraParams]:
+        # after validation, not before: a "before" validator hands pydantic Python objects, and
+        # strict validation would then refuse the lists that JSON and YAML give for tuples
+        return {"L": value.get("L", CameraParams()), "R": value.get("R", CameraParams()), **value}
 
     @model_validator(mode="after")
     def _check(self) -> BenchParams:

@@ -272,3 +272,16 @@ def test_loading_the_plugin_imports_no_opencv() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout.split()
     assert out == ["False", "False"]
+
+
+def test_a_cameras_true_calibration_is_accepted_as_a_recipe_gives_it() -> None:
+    """Recipes are validated strictly from YAML/JSON data, where tuples arrive as lists."""
+    from microalign.devices.sim.params import BenchParams
+    from microalign.engine.located_errors import validate_strict
+
+    rows = [[-1.0, 0.0, 0.0], [0.0, -0.5, 0.8660254], [0.0, 0.8660254, 0.5]]
+    params = validate_strict(
+        BenchParams, {"cameras": {"L": {"scale_um_per_px": [0.312, 0.311], "rotation": rows}}}
+    )
+    assert params.cameras["L"].scale_um_per_px == (0.312, 0.311)
+    assert set(params.cameras) == {"L", "R"} and params.cameras["R"].scale_um_per_px is None
