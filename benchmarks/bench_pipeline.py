@@ -195,3 +195,145 @@ def bench_autofocus(trials: int = 40, seed: int = 7) -> dict[str, float]:
         "autofocus_error_dof_mean": round(float(np.mean(errors)), 4),
         "autofocus_worst_start_offset_um": round(max(worst)[1], 2),
     }
+
+
+# ---------------------------------------------------------------------------------- self-calibration
+
+CALIBRATE = ROOT / "recipes" / "calibrate.yaml"
+
+
+def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
+    """Rotation by ``deg`` about the unit ``axis`` (Rodrigues)."""
+    k = axis / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    t = math.radians(deg)
+    return np.eye(3) + math.sin(t) * kx + (1 - math.cos(t)) * kx @ kx
+
+
+@dataclass(frozen=True)
+class CalScene:
+    """A scene (directions, noise seed) whose true calibration is the paper's turned by up to
+    ``max_deg`` about each camera axis and with scales off by up to ``max_pct``."""
+
+    scene: Scene
+    cameras: dict[str, tuple[list[list[float]], tuple[float, float]]]
+
+    def sets(self) -> list[str]:
+        out = []
+        for c, (rows, (kx, ky)) in self.cameras.items():
+            text = "[" + ",".join("[" + ",".join(f"{x:.12f}" for x in row) + "]" for row in rows) + "]"
+            out.append(f"devices.bench.with.cameras.{c}.rotation={text}")
+            out.append(f"devices.bench.with.cameras.{c}.scale_um_per_px=[{kx:.9f},{ky:.9f}]")
+        return out
+
+
+def cal_scenes(
+    n: int = 20, master_seed: int = 2027, max_deg: float = 2.0, max_pct: float = 2.0
+) -> list[CalScene]:
+    from microalign.devices.sim.params import PAPER_ROTATIONS, PAPER_SCALES, nearest_rotation
+
+    rng = np.random.default_rng(master_seed)
+    out = []
+    for scene in scenes(n, master_seed):
+        cams = {}
+        for c in ("L", "R"):
+            r = nearest_rotation(PAPER_ROTATIONS[c], c)
+            for axis in range(3):  # about the camera's own n, o and a in turn
+                r = _rot(r[:, axis], rng.uniform(-max_deg, max_deg)) @ r
+            kx, ky = (k * (1 + rng.uniform(-max_pct, max_pct) / 100) for k in PAPER_SCALES[c])
+            cams[c] = (r.tolist(), (kx, ky))
+        out.append(CalScene(scene, cams))
+    return out
+
+
+def _run(recipe: Path, sets: list[str], logs: Path, plugins: Any) -> Any:
+    from microalign.engine.load import load_recipe
+    from microalign.engine.observe import Observers
+    from microalign.engine.run import RecordingOptions
+    from microalign.engine.runner import Runner
+
+    compiled = load_recipe(recipe, plugins.registry, sets)
+    return Runner(
+        compiled,
+        Observers(plugins.pm),
+        dry_run=True,
+        logs_dir=logs,
+        recording=RecordingOptions(enabled=False),
+    ).run()
+
+
+def run_selfcal(cs: CalScene, logs: Path, plugins: Any) -> dict[str, Any]:
+    """Calibrate on the scene's bench, then align with that calibration; judged on truth."""
+    t0 = time.perf_counter()
+    bench = [f"vars.seed={cs.scene.seed}", *cs.sets()]
+    cal = _run(CALIBRATE, bench, logs, plugins)
+    out: dict[str, Any] = {"scene": cs, "status": cal.status, "seconds": 0.0}
+    if cal.status != "succeeded":
+        out["error"] = cal.summary.get("error")
+        return out
+    truth = cal.summary["truth"]["cameras"]
+    axis_err, scale_err = [], []
+    for c, res in cal.summary["steps"]["cal"]["cameras"].items():
+        got, true = np.asarray(res["rotation"]), np.asarray(truth[c]["rotation"])
+        axis_err += [_angle(got[:, i], true[:, i]) for i in range(3)]
+        scale_err += [
+            100 * abs(g / t - 1)
+            for g, t in zip(res["scale_um_per_px"], truth[c]["scale_um_per_px"], strict=True)
+        ]
+    out["calib_axis_error_deg"] = max(axis_err)
+    out["calib_scale_error_pct"] = max(scale_err)
+    file = cal.summary["steps"]["cal"]["file"]
+    align = _run(RECIPE, [*cs.scene.sets(), *cs.sets(), f"calibration={file}"], logs, plugins)
+    out["status"] = align.status
+    out["seconds"] = time.perf_counter() - t0
+    if align.status != "succeeded":
+        out["error"] = align.summary.get("error")
+        return out
+    o, t = align.summary["outputs"], align.summary["truth"]
+    out["hole_error_deg"] = _angle(o["hole_vector"], t["hole_vector_initial"])
+    out["tube_error_deg"] = _angle(o["tube_vector"], t["tube_vector"])
+    out["residual_true_deg"] = t["hole_tube_angle_deg"]
+    return out
+
+
+def bench_selfcal(n: int = 20) -> dict[str, Any]:
+    from microalign.engine.plugins import load_plugins
+
+    plugins = load_plugins()
+    logs = Path(tempfile.mkdtemp(prefix="microalign-bench-selfcal-"))
+    results = []
+    for k, cs in enumerate(cal_scenes(n)):
+        r = run_selfcal(cs, logs, plugins)
+        results.append(r)
+        print(
+            f"  self-calibrated scene {k + 1:2}/{n} seed {cs.scene.seed}: {r['status']}"
+            + (
+                f", axes {r['calib_axis_error_deg']:.4f} deg, scales {r['calib_scale_error_pct']:.4f} %, "
+                f"hole {r['hole_error_deg']:.4f} tube {r['tube_error_deg']:.4f} residual "
+                f"{r['residual_true_deg']:.4f} deg, {r['seconds']:.1f} s"
+                if r["status"] == "succeeded"
+                else f": {r.get('error')}"
+            ),
+            file=sys.stderr,
+            flush=True,
+        )
+    ok = [r for r in results if r["status"] == "succeeded"]
+    figures: dict[str, Any] = {"selfcal_scenes": n, "selfcal_failed_scenes": n - len(ok)}
+    if not ok:
+        return figures
+    pose = [(r["hole_error_deg"], r) for r in ok] + [(r["tube_error_deg"], r) for r in ok]
+    worst_axis = max(ok, key=lambda r: r["calib_axis_error_deg"])
+    worst_scale = max(ok, key=lambda r: r["calib_scale_error_pct"])
+    figures.update(
+        {
+            "calib_axis_error_deg": round(worst_axis["calib_axis_error_deg"], 5),
+            "calib_axis_error_mean_deg": round(float(np.mean([r["calib_axis_error_deg"] for r in ok])), 5),
+            "calib_axis_error_max_seed": worst_axis["scene"].scene.seed,
+            "calib_scale_error_pct": round(worst_scale["calib_scale_error_pct"], 5),
+            "calib_scale_error_mean_pct": round(float(np.mean([r["calib_scale_error_pct"] for r in ok])), 5),
+            "selfcal_pose_error_mean_deg": round(float(np.mean([p for p, _ in pose])), 5),
+            "selfcal_pose_error_max_deg": round(max(p for p, _ in pose), 5),
+            "selfcal_align_residual_true_deg": round(max(r["residual_true_deg"] for r in ok), 5),
+        }
+    )
+    return figures

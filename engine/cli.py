@@ -98,6 +98,44 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
     rp.add_argument("--web-port", type=int, default=None, help="web viewer port (default: a free one)")
     rp.add_argument("--data-port", type=int, default=None, help="port serving the .rrd (default: a free one)")
+    an = sub.add_parser(
+        "analyze",
+        help="error budget of a pose measurement: worst case of +-e px and Monte-Carlo",
+        description="The error of a direction measured from two cameras' image vectors: with +e px on "
+        "all four components, the worst case over their 16 sign combinations, and a Monte-Carlo estimate "
+        "for points of sigma px with the calibration's own uncertainty. Without --vector, the paper's "
+        "tube example: (16, -623) px in L and (-12, -660) px in R.",
+    )
+    an.add_argument(
+        "--calibration",
+        type=Path,
+        default=Path("recipes/calibration/paper.yaml"),
+        help="calibration file (default: %(default)s, the paper's)",
+    )
+    an.add_argument(
+        "--vector",
+        action="append",
+        default=[],
+        metavar="CAM=DU,DV",
+        help="a camera's image vector in px, by its name in the calibration file (give two)",
+    )
+    an.add_argument(
+        "--e-px", type=float, default=4.0, help="error per component for the worst case (default 4)"
+    )
+    an.add_argument(
+        "--sigma-px", type=float, default=0.1, help="point sigma for the Monte-Carlo (default 0.1)"
+    )
+    an.add_argument(
+        "--axis-sigma-deg", type=float, default=None, help="camera axis sigma (default: the file's)"
+    )
+    an.add_argument("--scale-sigma-pct", type=float, default=None, help="scale sigma (default: the file's)")
+    an.add_argument("--samples", type=int, default=4000, help="Monte-Carlo samples (default 4000)")
+    an.add_argument(
+        "--as-written",
+        action="store_true",
+        help="use the file's rotations as written, not their nearest rotations (as the paper's figures were)",
+    )
+    an.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     return p
 
 
@@ -198,12 +236,52 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+ANALYZE_STEP = "error_budget"
+"""The step type `analyze` runs on its own: the engine knows it only by this name."""
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from microalign.engine.errors import MicroalignError
+    from microalign.engine.standalone import run_alone
+
+    cameras: dict[str, dict[str, list[float]]] = {}
+    for text in args.vector:
+        name, _, rest = text.partition("=")
+        try:
+            du, dv = (float(x) for x in rest.split(","))
+        except ValueError:
+            raise MicroalignError(f"--vector {text!r}: expected CAM=DU,DV, such as L=16,-623") from None
+        cameras[name.strip()] = {"image_vector_px": [du, dv]}
+    params: dict[str, Any] = {"e_px": args.e_px, "sigma_px": args.sigma_px, "samples": args.samples}
+    params["as_written"] = args.as_written
+    if cameras:
+        params["cameras"] = cameras
+    if args.axis_sigma_deg is not None:
+        params["axis_sigma_deg"] = args.axis_sigma_deg
+    if args.scale_sigma_pct is not None:
+        params["scale_sigma_pct"] = args.scale_sigma_pct
+    calibration = args.calibration.resolve()
+    if not calibration.is_file():
+        raise MicroalignError(f"calibration file {args.calibration} not found (give --calibration FILE)")
+    outputs, log = run_alone(_plugins(args.plugin).registry, ANALYZE_STEP, params, calibration)
+    if args.json:
+        print(json.dumps(outputs))
+        return EXIT_OK
+    for line in log:
+        print(line, file=sys.stderr)
+    width = max(len(k) for k in outputs)
+    for key, value in outputs.items():
+        print(f"{key:{width}}  {value:.4f}" if isinstance(value, float) else f"{key:{width}}  {value}")
+    return EXIT_OK
+
+
 COMMANDS = {
     "run": cmd_run,
     "validate": cmd_validate,
     "plugins": cmd_plugins,
     "schema": cmd_schema,
     "replay": cmd_replay,
+    "analyze": cmd_analyze,
 }
 
 

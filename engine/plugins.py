@@ -32,6 +32,8 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "microalign.plugins.steps.fit",
     "microalign.plugins.steps.measure",
     "microalign.plugins.steps.alignment",
+    "microalign.plugins.steps.calibrate",
+    "microalign.plugins.steps.budget",
     "microalign.plugins.recorder",
     "microalign.devices.sim.plugins",
 )

@@ -15,6 +15,9 @@ The format (``microalign.calibration/1``), a YAML file::
           - [-0.019, 0.858, 0.514]
         scale_um_per_px: [0.310, 0.313]   # (k_x, k_y), um per pixel along u and v
         principal_point_px: null          # optional (u0, v0), px
+        uncertainty:                      # optional: 1-sigma of the calibration itself
+          axis_sigma_deg: [0.004, 0.004, 0.005]   # of the columns n, o, a, deg
+          scale_sigma_pct: [0.01, 0.01]           # of k_x, k_y, percent
       R: {...}
 
 Conventions are METHOD.md's: frame M (x, y horizontal, z up); for camera c the columns of
@@ -63,6 +66,7 @@ __all__ = [
     "ORTHONORMAL_TOLERANCE",
     "Calibration",
     "CalibrationInfo",
+    "CameraUncertainty",
     "load_calibration",
     "save_calibration",
 ]
@@ -107,6 +111,22 @@ class _Made(_Model):
         return value
 
 
+class _Uncertainty(_Model):
+    axis_sigma_deg: Annotated[list[Finite], Field(min_length=3, max_length=3)] = Field(
+        description="1-sigma angular uncertainty of the columns n, o, a, deg."
+    )
+    scale_sigma_pct: Annotated[list[Finite], Field(min_length=2, max_length=2)] = Field(
+        description="1-sigma uncertainty of k_x, k_y, percent."
+    )
+
+    @field_validator("axis_sigma_deg", "scale_sigma_pct")
+    @classmethod
+    def _non_negative(cls, value: list[float]) -> list[float]:
+        if any(x < 0 for x in value):
+            raise ValueError(f"uncertainties are >= 0, got {value}")
+        return value
+
+
 class _Camera(_Model):
     rotation: Annotated[list[Row], Field(min_length=3, max_length=3)] = Field(
         description="^M R_c as three rows; its columns are n (image u), o (image v), a (optical axis)."
@@ -115,6 +135,7 @@ class _Camera(_Model):
     principal_point_px: Pair | None = Field(
         None, description="(u0, v0): where the optical axis meets the image, px; optional."
     )
+    uncertainty: _Uncertainty | None = Field(None, description="1-sigma of this calibration; optional.")
 
 
 class _File(_Model):
@@ -133,6 +154,14 @@ class CalibrationInfo:
 
 
 @dataclass(frozen=True)
+class CameraUncertainty:
+    """1-sigma of one camera's calibration: its axes n, o, a (deg) and scales k_x, k_y (%)."""
+
+    axis_sigma_deg: tuple[float, float, float]
+    scale_sigma_pct: tuple[float, float]
+
+
+@dataclass(frozen=True)
 class Calibration:
     """A loaded calibration: cameras by name (rotations replaced by their nearest rotation),
     the warnings loading gave (``FILE:LINE:COL: message`` each), the file and its provenance."""
@@ -141,6 +170,8 @@ class Calibration:
     made: CalibrationInfo
     warnings: tuple[str, ...] = ()
     path: Path | None = None
+    uncertainty: dict[str, CameraUncertainty] | None = None
+    """Per camera, when the file gives it (a calibration microalign made itself does)."""
 
     def pair(self, left: str = "L", right: str = "R") -> tuple[CameraModel, CameraModel]:
         """The two cameras a pose measurement uses, in this order; a KeyError naming the
@@ -202,7 +233,7 @@ def _deviation_deg(rot: np.ndarray[Any, np.dtype[np.float64]]) -> float:
 
 
 def _camera(
-    name: str, spec: _Camera, src: Located, diag: Diagnostics, warnings: list[str]
+    name: str, spec: _Camera, src: Located, diag: Diagnostics, warnings: list[str], as_written: bool
 ) -> CameraModel | None:
     where = ("cameras", name, "rotation")
     rot = np.array(spec.rotation, dtype=np.float64)
@@ -224,7 +255,13 @@ def _camera(
         return None
     defect = float(np.max(np.abs(rot.T @ rot - np.eye(3))))
     nearest = rot  # a rotation to the digits written is kept as written: save and load are exact
-    if defect > EXACT_TOLERANCE:
+    if defect > EXACT_TOLERANCE and as_written:
+        file, span = src.locate(where)
+        warnings.append(
+            f"{file}:{span.line}:{span.col}: camera {name!r}: rotation used as written, "
+            f"{_deviation_deg(rot):.2f} deg from orthonormal (to reproduce figures computed that way)"
+        )
+    elif defect > EXACT_TOLERANCE:
         nearest, turned = nearest_rotation(rot)
         file, span = src.locate(where)
         warnings.append(
@@ -239,11 +276,16 @@ def _camera(
         rotation=nearest,
         scale_um_per_px=(spec.scale_um_per_px[0], spec.scale_um_per_px[1]),
         principal_point_px=None if pp is None else (pp[0], pp[1]),
+        orthonormal_tol=ORTHONORMAL_TOLERANCE if as_written else 1e-6,
     )
 
 
-def load_calibration(path: str | Path) -> Calibration:
+def load_calibration(path: str | Path, *, as_written: bool = False) -> Calibration:
     """Load and check a calibration file (format in the module docstring).
+
+    ``as_written`` keeps accepted rotations exactly as written instead of replacing them by
+    their nearest rotation: only to reproduce figures computed with such matrices (METHOD.md's
+    error examples use the paper's matrices as printed).
 
     Raises :class:`~microalign.engine.diagnostics.RecipeError` with every problem found, each
     as ``FILE:LINE:COL: message``."""
@@ -258,7 +300,7 @@ def load_calibration(path: str | Path) -> Calibration:
     warnings: list[str] = []
     cameras: dict[str, CameraModel] = {}
     for name, spec in model.cameras.items():
-        cam = _camera(name, spec, src, diag, warnings)
+        cam = _camera(name, spec, src, diag, warnings, as_written)
         if cam is not None:
             cameras[name] = cam
     for name in model.made.residuals_px or {}:
@@ -277,7 +319,21 @@ def load_calibration(path: str | Path) -> Calibration:
         how=model.made.how,
         residuals_px=dict(model.made.residuals_px) if model.made.residuals_px is not None else None,
     )
-    return Calibration(cameras=cameras, made=made, warnings=tuple(warnings), path=Path(path))
+    uncertainty = {
+        name: CameraUncertainty(
+            (
+                spec.uncertainty.axis_sigma_deg[0],
+                spec.uncertainty.axis_sigma_deg[1],
+                spec.uncertainty.axis_sigma_deg[2],
+            ),
+            (spec.uncertainty.scale_sigma_pct[0], spec.uncertainty.scale_sigma_pct[1]),
+        )
+        for name, spec in model.cameras.items()
+        if spec.uncertainty is not None
+    }
+    return Calibration(
+        cameras=cameras, made=made, warnings=tuple(warnings), path=Path(path), uncertainty=uncertainty or None
+    )
 
 
 def _num(x: float) -> str:
@@ -309,4 +365,11 @@ def save_calibration(cal: Calibration, path: str | Path) -> None:
         lines += [f"      - [{', '.join(_num(x) for x in row)}]" for row in cam.rotation]
         lines.append(f"    scale_um_per_px: {_pair(cam.scale_um_per_px)}")
         lines.append(f"    principal_point_px: {_pair(cam.principal_point_px)}")
+        u = (cal.uncertainty or {}).get(name)
+        if u is not None:
+            lines.append("    uncertainty:  # 1-sigma")
+            lines.append(f"      axis_sigma_deg: [{', '.join(_num(x) for x in u.axis_sigma_deg)}]  # n, o, a")
+            lines.append(
+                f"      scale_sigma_pct: [{', '.join(_num(x) for x in u.scale_sigma_pct)}]  # k_x, k_y"
+            )
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")

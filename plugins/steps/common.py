@@ -93,14 +93,15 @@ _warned: set[tuple[Path, int]] = set()
 
 
 @lru_cache(maxsize=8)
-def _load(path: Path, mtime_ns: int) -> Calibration:
+def _load(path: Path, mtime_ns: int, as_written: bool) -> Calibration:
     from microalign.plugins.calibration import load_calibration
 
-    return load_calibration(path)
+    return load_calibration(path, as_written=as_written)
 
 
-def load_calibration_cached(ctx: StepContext) -> Calibration:
-    """The recipe's calibration file, loaded (and checked) once per file version."""
+def load_calibration_cached(ctx: StepContext, *, as_written: bool = False) -> Calibration:
+    """The recipe's calibration file, loaded (and checked) once per file version; with
+    ``as_written`` its rotations are used exactly as written (see load_calibration)."""
     path = ctx.calibration_path
     if path is None:
         raise MicroalignError(
@@ -108,7 +109,7 @@ def load_calibration_cached(ctx: StepContext) -> Calibration:
             "`calibration: FILE` (recipes/calibration/paper.yaml is the paper's)"
         )
     version = (path, path.stat().st_mtime_ns)
-    cal = _load(*version)
+    cal = _load(*version, as_written)
     if version not in _warned:  # once per process and file version, not at every step
         _warned.add(version)
         for warning in cal.warnings:
@@ -116,9 +117,9 @@ def load_calibration_cached(ctx: StepContext) -> Calibration:
     return cal
 
 
-def camera_model(ctx: StepContext, name: str) -> CameraModel:
+def camera_model(ctx: StepContext, name: str, *, as_written: bool = False) -> CameraModel:
     """The calibrated model of camera ``name`` (its key in the calibration file)."""
-    cal = load_calibration_cached(ctx)
+    cal = load_calibration_cached(ctx, as_written=as_written)
     try:
         return cal.cameras[name]
     except KeyError:
