@@ -34,7 +34,12 @@ def run_alone(
     try:
         model = validate_strict(kind.params, params)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        problems = "; ".join(
+            ": ".join(
+                x for x in (".".join(str(p) for p in e["loc"]), e["msg"].removeprefix("Value error, ")) if x
+            )
+            for e in exc.errors()
+        )
         raise MicroalignError(f"{step_type}: {problems}") from None
     lines: list[str] = []
 

@@ -142,7 +142,8 @@ def _rodrigues(w: Array) -> Array:
     theta = float(np.linalg.norm(w))
     k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if theta < 1e-8:
-        return np.eye(3) + k + 0.5 * (k @ k)
+        series: Array = np.eye(3) + k + 0.5 * (k @ k)
+        return series
     out: Array = np.eye(3) + (math.sin(theta) / theta) * k + ((1.0 - math.cos(theta)) / theta**2) * (k @ k)
     return out
 
@@ -205,7 +206,7 @@ def _check_rank(name: str, centred: Array) -> float:
     return scale
 
 
-@dataclass
+@dataclass(frozen=True)
 class _State:
     rot: Array  # (3, 3)
     k: Array  # (2,) um/px
@@ -334,9 +335,13 @@ def solve_camera(
     coef, *_ = np.linalg.lstsq(design, y, rcond=None)
     rows = [coef[0:3, j] / spread for j in range(y.shape[1])]
     lin_res = y - design @ coef
-    for axis, row in zip("uv", rows[:2], strict=False):
-        if not np.linalg.norm(row) > 0:
-            raise FitError(f"camera {name!r}: the image does not move along {axis}: no scale can be solved")
+    for axis, row, col in zip("uv", rows[:2], y.T, strict=False):
+        # the image motion the row predicts over the moves, against the rounding of the data
+        if not float(np.linalg.norm(row)) * spread > 1e-9 * max(1.0, float(np.max(np.abs(col)))):
+            raise FitError(
+                f"camera {name!r}: the image does not move along {axis} when the manipulator does: "
+                "no scale can be solved (is the tip in view, the right camera named?)"
+            )
     orthogonality = _perpendicular_defect_deg(rows)
 
     # 2. scales and the start rotation from the raw rows
@@ -516,11 +521,11 @@ def solve_two_moves(
                 f"camera {name!r}: the {what} are parallel or zero: two independent moves are needed"
             )
     # [k_x n, k_y o] = (mm / m_scale) (dd / d_scale)^-1 * (m_scale / d_scale)
-    b: Array = np.linalg.solve((dd / d_scale).T, (mm / m_scale).T).T * (m_scale / d_scale)
+    b: Array = np.asarray(np.linalg.solve((dd / d_scale).T, (mm / m_scale).T).T * (m_scale / d_scale))
     kx, ky = float(np.linalg.norm(b[:, 0])), float(np.linalg.norm(b[:, 1]))
     n, o = b[:, 0] / kx, b[:, 1] / ky
-    a = np.cross(n, o)
-    a /= np.linalg.norm(a)
+    normal = np.cross(n, o)
+    a = normal / np.linalg.norm(normal)
     orth = _perpendicular_defect_deg([n, o])
     rot, turned = nearest_rotation(np.column_stack([n, o, a]))
     note = (
