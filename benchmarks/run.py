@@ -105,12 +105,13 @@ def render() -> dict[str, float]:
 
 
 def pipeline() -> dict[str, object]:
-    from bench_pipeline import bench_autofocus, bench_dryrun, bench_pipeline
+    from bench_pipeline import bench_autofocus, bench_dryrun, bench_pipeline, bench_selfcal
 
     figures: dict[str, object] = {}
     figures.update(bench_autofocus())
     figures.update(bench_dryrun())
     figures.update(bench_pipeline())
+    figures.update(bench_selfcal())
     return figures
 
 
@@ -121,6 +122,10 @@ TARGETS = {
     "align_iterations_max": ("<=", 3),
     "pipeline_failed_scenes": ("<=", 0),
     "dryrun_align_s": ("<=", 5.0),
+    "calib_axis_error_deg": ("<=", 0.02),
+    "calib_scale_error_pct": ("<=", 0.05),
+    "selfcal_pose_error_mean_deg": ("<=", 0.05),
+    "selfcal_failed_scenes": ("<=", 0),
     "autofocus_frames": ("<=", 12),
     "autofocus_error_dof": ("<=", 0.1),
     "engine_overhead_us_per_step": ("<=", 50.0),

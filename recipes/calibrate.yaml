@@ -1,5 +1,6 @@
 # The cameras calibrate themselves (METHOD.md, "Frames and calibration"): the manipulator moves
-# the tube tip through nine known positions (a box of +-30 um in x and y, 0 and +60 um in z),
+# the tube tip through nine known positions (the centre and corners of a box of +-30 um, 60 um
+# above where the tip starts),
 # each camera locates the tip sub-pixel in a frame focused on it, and least squares with
 # [n o a] kept a rotation gives each camera's axes and scales, with their uncertainties.
 # The result is written to the run's folder as calibration.yaml; use it with

@@ -1,7 +1,8 @@
 """``calibrate``: the cameras calibrate themselves by watching the tube tip move.
 
 The manipulator moves the tube tip through a pattern of known displacements (at least three
-non-coplanar ones); each camera locates the tip, sub-pixel, in a frame focused on it. Per
+non-coplanar ones; by default the centre and corners of a box of +-30 um, 60 um above where the
+tip starts), and goes back to where it started; each camera locates the tip, sub-pixel, in a frame focused on it. Per
 camera, least squares on ``u = u0' + n.p / k_x``, ``v = v0' + o.p / k_y`` with ``[n o a]`` kept
 a proper rotation gives the axes and the scales with their uncertainties
 (plugins/geometry/calibrate.py). The result is written as a calibration file in the run's
@@ -47,10 +48,18 @@ class CalibrateParams(Model):
         min_length=1, description="By name in the calibration file to write: each camera and its focus stage."
     )
     step_um: float = Field(
-        30.0, gt=0, le=500, description="Size of the pattern: moves of +-step in x and y, 0 and +2 step in z."
+        30.0,
+        gt=0,
+        le=500,
+        description="Size of the pattern: moves of +-step in x and y, +step and +3 step in z.",
+    )
+    origin_um: Vec3 = Field(
+        (0.0, 0.0, 60.0),
+        description="Centre of the pattern, from where the tip is at the start, um; lifted by default so "
+        "that the tip stays clear of the sphere's silhouette in the images.",
     )
     moves_um: list[Vec3] | None = Field(
-        None, min_length=3, description="Explicit displacements from the start instead of the pattern, um."
+        None, min_length=4, description="Explicit positions from the origin instead of the pattern, um."
     )
     tip_search_um: list[float] = Field(
         DEFAULT_SEARCH,
@@ -83,46 +92,60 @@ class CalibrateOutputs(Model):
 
 
 def pattern(step_um: float) -> list[Vec3]:
-    """The start, and the corners of a box: x and y +-step, z 0 and +2 step (away from the
-    sphere below, so the tip never passes in front of it)."""
+    """The centre and the eight corners of a box of +-step: nine positions, far from coplanar."""
     s = step_um
-    corners = [(x, y, z) for z in (0.0, 2 * s) for y in (-s, s) for x in (-s, s)]
+    corners = [(x, y, z) for z in (-s, s) for y in (-s, s) for x in (-s, s)]
     return [(0.0, 0.0, 0.0), *corners]
 
 
 @step("calibrate", params=CalibrateParams, outputs=CalibrateOutputs)
 def calibrate(ctx: StepContext, params: CalibrateParams) -> CalibrateOutputs:
     """Calibrate the cameras from known moves of the tube tip; write a calibration file."""
-    from microalign.plugins.calibration import Calibration, CalibrationInfo, save_calibration
+    from microalign.plugins.calibration import (
+        Calibration,
+        CalibrationInfo,
+        CameraUncertainty,
+        save_calibration,
+    )
     from microalign.plugins.geometry.calibrate import solve_camera
 
     manip = ctx.device(params.manipulator, Manipulator)
     rig = {name: _Rig(ctx, name, spec) for name, spec in params.cameras.items()}
     moves = [np.asarray(m, dtype=float) for m in (params.moves_um or pattern(params.step_um))]
-    start = np.asarray(manip.position_um(), dtype=float)
-    for r in rig.values():
-        r.find_tip_focus(params.tip_search_um)
-    frames = sum(r.frames for r in rig.values())
+    home = np.asarray(manip.position_um(), dtype=float)
+    start = home + np.asarray(params.origin_um, dtype=float)
     results: dict[str, Any] = {}
     try:
+        manip.move_to(tuple(float(c) for c in start))  # type: ignore[arg-type]
+        for r in rig.values():
+            r.find_tip_focus(params.tip_search_um)
         for k in range(params.passes):
             seen: dict[str, list[tuple[float, float]]] = {n: [] for n in rig}
-            where: list[np.ndarray] = []
+            where: dict[str, list[np.ndarray]] = {n: [] for n in rig}
             for m in moves:
                 ctx.check_cancelled()
                 manip.move_to(tuple(float(c) for c in start + m))  # type: ignore[arg-type]
                 at = np.asarray(manip.position_um(), dtype=float)
-                where.append(at)
                 for name, r in rig.items():
-                    seen[name].append(r.tip_at(at - start, results.get(name)))
+                    try:
+                        seen[name].append(r.tip_at(at - start, results.get(name)))
+                    except MeasurementError as exc:  # that position is lost to this camera only
+                        ctx.log.text(f"{ctx.step.id}: camera {name!r} at {_fmt(m)} um: {exc}", "warning")
+                        continue
+                    where[name].append(at)
             for name in rig:
+                if len(seen[name]) < 5:
+                    raise MeasurementError(
+                        f"camera {name!r} located the tip at only {len(seen[name])} of {len(moves)} positions; "
+                        "five are needed (a smaller step_um keeps the tip in view)"
+                    )
                 results[name] = solve_camera(
-                    name, np.array(where), np.array(seen[name]), point_sigma_px=params.point_sigma_px
+                    name, np.array(where[name]), np.array(seen[name]), point_sigma_px=params.point_sigma_px
                 )
                 ctx.log.points(rig[name].spec.camera, f"tip_pass{k + 1}", np.array(seen[name]), radius_px=2.0)
                 ctx.log.scalar(f"calibration.{name}.rms_px", results[name].rms_px, "px")
     finally:
-        manip.move_to(tuple(float(c) for c in start))  # type: ignore[arg-type]
+        manip.move_to(tuple(float(c) for c in home))  # type: ignore[arg-type]
     frames = sum(r.frames for r in rig.values())
     if ctx.run_dir is None:
         raise MicroalignError(f"step {ctx.step.id!r}: no run folder to write the calibration into")
@@ -135,7 +158,15 @@ def calibrate(ctx: StepContext, params: CalibrateParams) -> CalibrateOutputs:
         ),
         residuals_px={name: float(res.rms_px) for name, res in results.items()},
     )
-    save_calibration(Calibration(cameras={n: r.camera for n, r in results.items()}, made=made), path)
+    uncertainty = {
+        n: CameraUncertainty(
+            tuple(float(x) for x in r.axis_sigma_deg),  # type: ignore[arg-type]
+            (float(r.scale_sigma_pct[0]), float(r.scale_sigma_pct[1])),
+        )
+        for n, r in results.items()
+    }
+    cal = Calibration(cameras={n: r.camera for n, r in results.items()}, made=made, uncertainty=uncertainty)
+    save_calibration(cal, path)
     ctx.log.text(f"{ctx.step.id}: calibration written to {path}")
     return CalibrateOutputs(
         file=str(path),
@@ -182,35 +213,45 @@ class _Rig:
         }
 
     def find_tip_focus(self, offsets: list[float]) -> None:
-        """The stage position focused on the tip: along the sweep, the sharp stretch's
-        distance from the tip grows linearly with the focus; where it is zero is the tip."""
-        from microalign.plugins.vision.tube import find_tube
-
+        """The stage position focused on the tip. Along a sweep, the sharp stretch's distance
+        from the tip grows linearly with the focus; where that line reaches the tip is the
+        tip's focus. A coarse sweep finds the line; four frames just behind the tip, where the
+        tip itself is sharpest, pin it down."""
         home = self.stage.position_um()
-        z, s = [], []
-        for off in offsets:
-            self.ctx.check_cancelled()
-            image = self.grab(home + off)
-            try:
-                obs = find_tube(image, **self._kw(image))
-            except MeasurementError:
-                continue
-            if obs.tip_px is None:
-                continue
-            z.append(home + off)
-            s.append(float(np.hypot(*np.subtract(obs.point_px, obs.tip_px))))
+        z, s = self._sweep([home + off for off in offsets])
         if len(z) < 2:
             raise MeasurementError(
                 f"camera {self.name!r}: the tube's sharp stretch and its tip were seen in {len(z)} of "
                 f"{len(offsets)} frames of the sweep {home + offsets[0]:.0f}..{home + offsets[-1]:.0f} um; "
                 "two are needed to find the tip's focus (move tip_search_um)"
             )
-        slope, intercept = np.polyfit(np.array(s), np.array(z), 1)
+        slope, first = _robust_line(np.array(s), np.array(z))
+        z2, s2 = self._sweep([first + d for d in (3.0, 6.0, 9.0, 12.0)])
+        slope, intercept = _robust_line(np.array(s + s2), np.array(z + z2))
         self.tip_focus_um = float(intercept)
         self.ctx.log.text(
             f"calibrate: camera {self.name!r}: tip in focus at {self.tip_focus_um:.2f} um "
-            f"({len(z)} sweep frames, {slope:.3f} um of focus per px along the tube)"
+            f"({len(z) + len(z2)} sweep frames, {slope:.3f} um of focus per px along the tube)"
         )
+
+    def _sweep(self, positions: list[float]) -> tuple[list[float], list[float]]:
+        """Stage positions where a sharp stretch and the tip were seen, and the stretch's
+        signed distance (px) from the tip along the tube."""
+        from microalign.plugins.vision.tube import find_tube
+
+        z, s = [], []
+        for at in positions:
+            self.ctx.check_cancelled()
+            image = self.grab(at)
+            try:
+                obs = find_tube(image, **self._kw(image))
+            except MeasurementError:
+                continue
+            if obs.tip_px is None:
+                continue
+            z.append(at)
+            s.append(float(np.subtract(obs.point_px, obs.tip_px) @ np.asarray(obs.direction_px)))
+        return z, s
 
     def tip_at(self, moved_um: np.ndarray, last: Any) -> tuple[float, float]:
         """The tip's image after a move of ``moved_um`` from the start, focused where the best
@@ -221,6 +262,25 @@ class _Rig:
         image = self.grab(self.tip_focus_um + float(a @ moved_um))
         obs = locate_tip(image, **self._kw(image))
         return (float(obs.tip_px[0]), float(obs.tip_px[1]))
+
+
+def _robust_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """``y = slope x + intercept`` by least squares, dropping the worst point while it lies more
+    than 2 um and three times the others' typical residual off (a sweep frame that took some
+    other structure for the tube's sharp stretch), down to three points."""
+    keep = np.ones(len(x), dtype=bool)
+    while True:
+        slope, intercept = np.polyfit(x[keep], y[keep], 1)
+        res = np.abs(y - (slope * x + intercept))
+        worst = int(np.argmax(np.where(keep, res, -1.0)))
+        others = np.median(res[keep & (np.arange(len(x)) != worst)]) if keep.sum() > 2 else 0.0
+        if keep.sum() <= 3 or res[worst] <= max(2.0, 3 * others):
+            return float(slope), float(intercept)
+        keep[worst] = False
+
+
+def _fmt(v: Any) -> str:
+    return "(" + ", ".join(f"{float(c):g}" for c in v) + ")"
 
 
 def _result(res: Any) -> CameraResult:
