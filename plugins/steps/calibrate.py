@@ -286,10 +286,10 @@ def _fmt(v: Any) -> str:
 def _result(res: Any) -> CameraResult:
     rot = res.camera.rotation
     return CameraResult(
-        rotation=tuple(tuple(float(x) for x in row) for row in rot),  # type: ignore[arg-type]
+        rotation=tuple(tuple(float(x) for x in row) for row in rot),
         scale_um_per_px=(float(res.camera.scale_um_per_px[0]), float(res.camera.scale_um_per_px[1])),
         rms_px=float(res.rms_px),
-        axis_sigma_deg=tuple(float(x) for x in res.axis_sigma_deg),  # type: ignore[arg-type]
+        axis_sigma_deg=tuple(float(x) for x in res.axis_sigma_deg),
         scale_sigma_pct=(float(res.scale_sigma_pct[0]), float(res.scale_sigma_pct[1])),
         points=int(res.points),
     )
