@@ -215,23 +215,30 @@ class _Rig:
     def find_tip_focus(self, offsets: list[float]) -> None:
         """The stage position focused on the tip. Along a sweep, the sharp stretch's distance
         from the tip grows linearly with the focus; where that line reaches the tip is the
-        tip's focus. A coarse sweep finds the line; four frames just behind the tip, where the
-        tip itself is sharpest, pin it down."""
+        tip's focus. A coarse sweep gives candidate lines (every pair of frames; a frame focused
+        in front of the tip can show a stretch that is not there); four frames just behind a
+        candidate's tip, where the tip itself is sharpest, confirm it and pin it down."""
         home = self.stage.position_um()
         z, s = self._sweep([home + off for off in offsets])
-        if len(z) < 2:
-            raise MeasurementError(
-                f"camera {self.name!r}: the tube's sharp stretch and its tip were seen in {len(z)} of "
-                f"{len(offsets)} frames of the sweep {home + offsets[0]:.0f}..{home + offsets[-1]:.0f} um; "
-                "two are needed to find the tip's focus (move tip_search_um)"
-            )
-        slope, first = _robust_line(np.array(s), np.array(z))
-        z2, s2 = self._sweep([first + d for d in (3.0, 6.0, 9.0, 12.0)])
-        slope, intercept = _robust_line(np.array(s + s2), np.array(z + z2))
-        self.tip_focus_um = float(intercept)
         self.ctx.log.text(
-            f"calibrate: camera {self.name!r}: tip in focus at {self.tip_focus_um:.2f} um "
-            f"({len(z) + len(z2)} sweep frames, {slope:.3f} um of focus per px along the tube)"
+            f"calibrate: camera {self.name!r}: sweep (focus um, stretch px from the tip): "
+            + ", ".join(f"({a:.1f}, {b:.1f})" for a, b in zip(z, s, strict=True)),
+            "debug",
+        )
+        for guess in _candidate_tips(np.array(s), np.array(z)):
+            z2, s2 = self._sweep([guess + d for d in (3.0, 6.0, 9.0, 12.0)])
+            if len(z2) >= 2:
+                slope, intercept = _robust_line(np.array(s2), np.array(z2))
+                self.tip_focus_um = float(intercept)
+                self.ctx.log.text(
+                    f"calibrate: camera {self.name!r}: tip in focus at {self.tip_focus_um:.2f} um "
+                    f"({len(z2)} frames behind it, {slope:.3f} um of focus per px along the tube)"
+                )
+                return
+        raise MeasurementError(
+            f"camera {self.name!r}: the tip's focus was not found: the sweep "
+            f"{home + offsets[0]:.0f}..{home + offsets[-1]:.0f} um saw the tube's sharp stretch and its tip in "
+            f"{len(z)} of {len(offsets)} frames, and no line through them led to the tip (move tip_search_um)"
         )
 
     def _sweep(self, positions: list[float]) -> tuple[list[float], list[float]]:
@@ -262,6 +269,26 @@ class _Rig:
         image = self.grab(self.tip_focus_um + float(a @ moved_um))
         obs = locate_tip(image, **self._kw(image))
         return (float(obs.tip_px[0]), float(obs.tip_px[1]))
+
+
+def _candidate_tips(s: np.ndarray, z: np.ndarray) -> list[float]:
+    """Candidate tip focus positions from sweep frames: the intercept at zero distance of the
+    line through each pair of frames, best supported first (frames within 2 um of the line),
+    near-duplicates merged."""
+    scored: list[tuple[int, float]] = []
+    for i in range(len(s)):
+        for j in range(i + 1, len(s)):
+            if abs(s[j] - s[i]) < 5.0:
+                continue
+            slope = (z[j] - z[i]) / (s[j] - s[i])
+            intercept = float(z[i] - slope * s[i])
+            support = int(np.count_nonzero(np.abs(z - (slope * s + intercept)) <= 2.0))
+            scored.append((support, intercept))
+    out: list[float] = []
+    for _, intercept in sorted(scored, key=lambda t: -t[0]):
+        if all(abs(intercept - o) > 3.0 for o in out):
+            out.append(intercept)
+    return out
 
 
 def _robust_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
