@@ -116,7 +116,6 @@ def test_coplanar_moves_are_refused(plugins, tmp_path) -> None:
 def test_a_sweep_that_misses_the_tube_says_so(plugins, tmp_path) -> None:
     result = run(plugins, "calibrate.yaml", tmp_path, "steps.cal.with.tip_search_um=[-40,-30,-20]")
     assert result.status == "failed"
-    assert (
-        "camera 'L': the tube's sharp stretch and its tip were seen in 0 of 3 frames"
-        in result.summary["error"]["message"]
-    )
+    message = result.summary["error"]["message"]
+    assert "camera 'L': the tip's focus was not found: the sweep" in message
+    assert "saw the tube's sharp stretch and its tip in 0 of 3 frames" in message
