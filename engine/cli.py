@@ -154,6 +154,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     for path in args.recipes:
         try:
             c = load_recipe(path, plugins.registry, args.sets)
+            if c.calibration is not None:
+                plugins.pm.hook.microalign_check_calibration(path=c.calibration)
         except RecipeError as exc:
             bad += 1
             print(exc, file=sys.stderr)
@@ -171,6 +173,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     plugins = _plugins(args.plugin)
     compiled = load_recipe(args.recipe, plugins.registry, args.sets)
+    if compiled.calibration is not None:  # a broken file is refused before any device opens
+        plugins.pm.hook.microalign_check_calibration(path=compiled.calibration)
     logs = args.logs or Path(os.environ.get("MICROALIGN_LOGS", "logs"))
     console = None
     if not args.json:

@@ -16,6 +16,7 @@ ends the run.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import pluggy
@@ -37,6 +38,13 @@ def microalign_register_steps(register: Callable[[StepType], None]) -> None:
 @hookspec
 def microalign_register_devices(register: Callable[[DeviceType | type], None]) -> None:
     """Register device types: call ``register(cls)`` once per class decorated with ``@device``."""
+
+
+@hookspec
+def microalign_check_calibration(path: Path) -> None:
+    """Check a recipe's calibration file before any device opens (``validate`` and ``run``);
+    raise :class:`~microalign.engine.diagnostics.RecipeError` with every problem, located. The
+    engine does not read calibration files: the plugin that defines their format does."""
 
 
 @hookspec

@@ -34,6 +34,7 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "microalign.plugins.steps.alignment",
     "microalign.plugins.steps.calibrate",
     "microalign.plugins.steps.budget",
+    "microalign.plugins.calibration",
     "microalign.plugins.recorder",
     "microalign.devices.sim.plugins",
 )

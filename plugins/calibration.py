@@ -55,6 +55,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from microalign.engine import hookimpl
 from microalign.engine.diagnostics import Diagnostics
 from microalign.engine.located_errors import model_keys, report_validation, validate_strict
 from microalign.engine.source import Located, Path_, load_file
@@ -334,6 +335,12 @@ def load_calibration(path: str | Path, *, as_written: bool = False) -> Calibrati
     return Calibration(
         cameras=cameras, made=made, warnings=tuple(warnings), path=Path(path), uncertainty=uncertainty or None
     )
+
+
+@hookimpl
+def microalign_check_calibration(path: Path) -> None:
+    """``validate`` and ``run`` check a recipe's calibration file with :func:`load_calibration`."""
+    load_calibration(path)
 
 
 def _num(x: float) -> str:

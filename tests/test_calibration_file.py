@@ -199,3 +199,20 @@ def test_perturbed_rotations_load_within_the_tolerance_and_not_beyond(
             (problem,) = info.value.problems
             assert (problem.line, problem.col) == (5, 15)
             assert problem.message.startswith("camera 'C': rotation is not orthonormal within 0.02: ")
+
+
+def test_validate_and_run_refuse_a_recipe_whose_calibration_is_broken(tmp_path) -> None:
+    """The file is checked before any device opens: the paper's printed typo, located."""
+    from support import run_cli
+
+    (tmp_path / "cal.yaml").write_text((FIXTURES / "printed-typo.yaml").read_text())
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text("name: r\ncalibration: cal.yaml\nsteps:\n  - {id: b, use: error_budget}\n")
+    for args in (["validate", str(recipe)], ["run", str(recipe), "--logs", str(tmp_path / "logs")]):
+        res = run_cli(*args)
+        assert res.returncode == 2
+        assert (
+            f"{tmp_path / 'cal.yaml'}:14:7: camera 'R': rotation is not orthonormal within 0.02" in res.stderr
+        )
+        assert "Traceback" not in res.stderr
+    assert not (tmp_path / "logs").exists()
