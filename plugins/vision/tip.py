@@ -38,8 +38,9 @@ On the simulator (``tests/test_vision_tip.py``), over a grid of tip moves with f
 the tip: scatter ~0.02 px along and ~0.007 px across at 8 bit (noise: the estimates agree); noise-free,
 bias and scatter ~0.001 px, the bias moving by < 0.001 px per um of defocus. ~45 ms a frame.
 
-Dependency: step (1) uses ``tube.py``'s private ``_coarse_axis`` and ``_Strip`` (the very code of
-``find_tube``), since ``find_tube`` itself raises on a frame whose sharpest stretch is at the tip.
+Dependency: step (1) uses ``tube.py``'s building blocks ``coarse_axis`` and ``TubeStrip`` (the very
+code of ``find_tube``), since ``find_tube`` itself raises on a frame whose sharpest stretch is at
+the tip.
 
 Conventions as in ``tube.py``: images ``(H, W)``, pixel centres at integers; geometry in um
 (``x = u k_x``, ``y = v k_y``), results in px; along-axis positions px from the tip towards the body.
@@ -56,7 +57,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from microalign.engine.errors import MeasurementError
-from microalign.plugins.vision.tube import _coarse_axis, _Geom, _Strip
+from microalign.plugins.vision.tube import TubeGeometry, TubeStrip, coarse_axis
 
 __all__ = ["TipObservation", "locate_tip"]
 
@@ -112,12 +113,12 @@ def locate_tip(
     h_img, w_img = img.shape
     u0, v0, u1, v1 = (0, 0, w_img, h_img) if roi is None else roi
     box = (max(0, int(u0)), max(0, int(v0)), min(w_img, int(u1)), min(h_img, int(v1)))
-    geom = _Geom(float(scale_um_per_px[0]), float(scale_um_per_px[1]), box, exclude_circle)
+    geom = TubeGeometry(float(scale_um_per_px[0]), float(scale_um_per_px[1]), box, exclude_circle)
     radius = outer_diameter_um / 2.0
     img32 = img.astype(np.float32)
-    p, t = _coarse_axis(img32, geom, radius)
-    p, t = _Strip(img32, geom, p, t, radius, 0.5 * radius, 2).fit()
-    strip = _Strip(img32, geom, p, t, radius, 0.2 * radius, 1)
+    p, t = coarse_axis(img32, geom, radius)
+    p, t = TubeStrip(img32, geom, p, t, radius, 0.5 * radius, 2).fit()
+    strip = TubeStrip(img32, geom, p, t, radius, 0.2 * radius, 1)
     p, t = strip.fit()
     sign, s_rough = _rough_tip(strip, direction_hint)
     t_out = sign * t  # tip -> body, unit in um
@@ -157,7 +158,7 @@ def _ncdf(x: F64) -> F64:
     return out
 
 
-def _rough_tip(strip: _Strip, hint: tuple[float, float] | None) -> tuple[int, float]:
+def _rough_tip(strip: TubeStrip, hint: tuple[float, float] | None) -> tuple[int, float]:
     """Which end of the band is the tip (``+1``: its low-``s`` end, so ``strip.t`` points to the body)
     and where the band's darkness reaches half its plateau there (``strip`` coordinate, um)."""
     geom, ds, box = strip.geom, float(strip.s[1] - strip.s[0]), strip.geom.box
@@ -232,7 +233,9 @@ def _gauss_newton(
 class _Patch:
     """The normalised darkness (rows ``a`` along ``t``, columns ``x`` across, um) around ``base``."""
 
-    def __init__(self, img: NDArray[np.float32], geom: _Geom, base: F64, t: F64, radius: float) -> None:
+    def __init__(
+        self, img: NDArray[np.float32], geom: TubeGeometry, base: F64, t: F64, radius: float
+    ) -> None:
         k = min(geom.kx, geom.ky)
         self.geom, self.radius, self.k = geom, radius, k
         self.ha, self.hx = 0.25 * k, 0.5 * k

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 
 from microalign.engine.errors import MeasurementError
 
-__all__ = ["TubeObservation", "find_tube"]
+__all__ = ["TubeGeometry", "TubeObservation", "TubeStrip", "coarse_axis", "find_tube"]
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -69,7 +69,9 @@ class TubeObservation:
 
 
 @dataclass(frozen=True)
-class _Geom:
+class TubeGeometry:
+    """Scales (um/px), the search box and the excluded circle (px): where the tube may be."""
+
     kx: float
     ky: float
     box: Box
@@ -103,22 +105,22 @@ def find_tube(
     h_img, w_img = img.shape
     u0, v0, u1, v1 = (0, 0, w_img, h_img) if roi is None else roi
     box = (max(0, int(u0)), max(0, int(v0)), min(w_img, int(u1)), min(h_img, int(v1)))
-    geom = _Geom(float(scale_um_per_px[0]), float(scale_um_per_px[1]), box, exclude_circle)
+    geom = TubeGeometry(float(scale_um_per_px[0]), float(scale_um_per_px[1]), box, exclude_circle)
     radius = outer_diameter_um / 2.0
     img32 = img.astype(np.float32)
-    p, t = _coarse_axis(img32, geom, radius)
-    coarse = _Strip(img32, geom, p, t, radius, 0.5 * radius, 2)  # searches widely, every 2 px along
+    p, t = coarse_axis(img32, geom, radius)
+    coarse = TubeStrip(img32, geom, p, t, radius, 0.5 * radius, 2)  # searches widely, every 2 px along
     p, t = coarse.fit()
-    strip = _Strip(img32, geom, p, t, radius, 0.2 * radius, 1)
+    strip = TubeStrip(img32, geom, p, t, radius, 0.2 * radius, 1)
     p, t = strip.fit()
     return strip.observe(p, t, direction_hint)
 
 
-def _no_tube(geom: _Geom, why: str) -> MeasurementError:
+def _no_tube(geom: TubeGeometry, why: str) -> MeasurementError:
     return MeasurementError(f"no tube found in the roi {geom.box}: {why}")
 
 
-def _coarse_axis(img: F32, geom: _Geom, radius: float) -> tuple[F64, F64]:
+def coarse_axis(img: F32, geom: TubeGeometry, radius: float) -> tuple[F64, F64]:
     """First line (point, unit direction; um) through the middle of the largest wall-pair blob."""
     u0, v0, u1, v1 = geom.box
     r_px = radius / math.sqrt(geom.kx * geom.ky)
@@ -178,13 +180,13 @@ def _coarse_axis(img: F32, geom: _Geom, radius: float) -> tuple[F64, F64]:
     return best[1] * k, best[2] * k / np.linalg.norm(best[2] * k)
 
 
-class _Strip:
+class TubeStrip:
     """Cross-sections perpendicular (in um) to the line ``p + s t`` (um), every ~1 px along it across
     the roi: darkness profiles ``dark`` (rows, samples at ``x``), symmetry centres ``c`` (um, NaN for
     rows outside the roi or excluded), sharpness and integrated darkness ``mass`` per row."""
 
     def __init__(
-        self, img: F32, geom: _Geom, p: F64, t: F64, radius: float, search: float, step: int
+        self, img: F32, geom: TubeGeometry, p: F64, t: F64, radius: float, search: float, step: int
     ) -> None:
         self.geom, self.p, self.t, self.radius = geom, p, t, radius
         self.nrm = np.array([-t[1], t[0]])
@@ -356,7 +358,7 @@ def _clip_line(p: F64, t: F64, box: tuple[float, float, float, float]) -> tuple[
     return lo, hi
 
 
-def _rows_inside(geom: _Geom, centre_um: F64, half_um: F64, margin: float) -> NDArray[np.bool_]:
+def _rows_inside(geom: TubeGeometry, centre_um: F64, half_um: F64, margin: float) -> NDArray[np.bool_]:
     """Rows (segments ``centre +- half``, um) lying in the roi and clear of the excluded circle."""
     a, b = geom.px(centre_um - half_um), geom.px(centre_um + half_um)
     u0, v0, u1, v1 = geom.box
