@@ -71,24 +71,28 @@ def scenes(n: int = 20, master_seed: int = 2026) -> list[Scene]:
     return out
 
 
-def run_scene(scene: Scene, logs: Path, plugins: Any = None) -> dict[str, Any]:
-    """Run the alignment recipe on one scene (recording off); the figures judged on truth."""
+def _run(recipe: Path, sets: list[str], logs: Path, plugins: Any) -> Any:
     from microalign.engine.load import load_recipe
     from microalign.engine.observe import Observers
-    from microalign.engine.plugins import load_plugins
     from microalign.engine.run import RecordingOptions
     from microalign.engine.runner import Runner
 
-    plugins = plugins or load_plugins()
-    compiled = load_recipe(RECIPE, plugins.registry, scene.sets())
-    t0 = time.perf_counter()
-    result = Runner(
+    compiled = load_recipe(recipe, plugins.registry, sets)
+    return Runner(
         compiled,
         Observers(plugins.pm),
         dry_run=True,
         logs_dir=logs,
         recording=RecordingOptions(enabled=False),
     ).run()
+
+
+def run_scene(scene: Scene, logs: Path, plugins: Any = None) -> dict[str, Any]:
+    """Run the alignment recipe on one scene (recording off); the figures judged on truth."""
+    from microalign.engine.plugins import load_plugins
+
+    t0 = time.perf_counter()
+    result = _run(RECIPE, scene.sets(), logs, plugins or load_plugins())
     elapsed = time.perf_counter() - t0
     summary = result.summary
     out: dict[str, Any] = {"scene": scene, "status": result.status, "seconds": elapsed}
@@ -244,22 +248,6 @@ def cal_scenes(
             cams[c] = (r.tolist(), (kx, ky))
         out.append(CalScene(scene, cams))
     return out
-
-
-def _run(recipe: Path, sets: list[str], logs: Path, plugins: Any) -> Any:
-    from microalign.engine.load import load_recipe
-    from microalign.engine.observe import Observers
-    from microalign.engine.run import RecordingOptions
-    from microalign.engine.runner import Runner
-
-    compiled = load_recipe(recipe, plugins.registry, sets)
-    return Runner(
-        compiled,
-        Observers(plugins.pm),
-        dry_run=True,
-        logs_dir=logs,
-        recording=RecordingOptions(enabled=False),
-    ).run()
 
 
 def run_selfcal(cs: CalScene, logs: Path, plugins: Any) -> dict[str, Any]:

@@ -57,7 +57,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from microalign.engine.errors import MeasurementError
-from microalign.plugins.vision.tube import TubeGeometry, TubeStrip, coarse_axis
+from microalign.plugins.vision.tube import TubeGeometry, TubeStrip, centreline
 
 __all__ = ["TipObservation", "locate_tip"]
 
@@ -107,19 +107,8 @@ def locate_tip(
     refused. Raises MeasurementError when no tube is found, when no end of it (or both, without a hint)
     is visible in the roi, when the tip's neighbourhood leaves the roi or enters the excluded circle,
     or when the end's step is too faint or its fit fails."""
-    img = np.asarray(image)
-    if img.ndim != 2 or min(img.shape) < 16:
-        raise MeasurementError(f"locate_tip needs a 2-D image of at least 16 x 16 px, got shape {img.shape}")
-    h_img, w_img = img.shape
-    u0, v0, u1, v1 = (0, 0, w_img, h_img) if roi is None else roi
-    box = (max(0, int(u0)), max(0, int(v0)), min(w_img, int(u1)), min(h_img, int(v1)))
-    geom = TubeGeometry(float(scale_um_per_px[0]), float(scale_um_per_px[1]), box, exclude_circle)
-    radius = outer_diameter_um / 2.0
-    img32 = img.astype(np.float32)
-    p, t = coarse_axis(img32, geom, radius)
-    p, t = TubeStrip(img32, geom, p, t, radius, 0.5 * radius, 2).fit()
-    strip = TubeStrip(img32, geom, p, t, radius, 0.2 * radius, 1)
-    p, t = strip.fit()
+    strip, p, t = centreline(image, scale_um_per_px, outer_diameter_um, roi, exclude_circle, who="locate_tip")
+    img32, geom, radius = strip.img, strip.geom, strip.radius
     sign, s_rough = _rough_tip(strip, direction_hint)
     t_out = sign * t  # tip -> body, unit in um
     rough = p + float((strip.p + s_rough * strip.t - p) @ t) * t

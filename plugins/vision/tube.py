@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 
 from microalign.engine.errors import MeasurementError
 
-__all__ = ["TubeGeometry", "TubeObservation", "TubeStrip", "coarse_axis", "find_tube"]
+__all__ = ["TubeGeometry", "TubeObservation", "TubeStrip", "centreline", "coarse_axis", "find_tube"]
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -99,9 +99,24 @@ def find_tube(
     sharp stretch (focus at or in front of the tip, the stretch within about its half-width of the tip
     or running out of the roi); when the band ends inside the roi at both ends; or when no tip is
     visible and no hint given."""
+    strip, p, t = centreline(image, scale_um_per_px, outer_diameter_um, roi, exclude_circle, who="find_tube")
+    return strip.observe(p, t, direction_hint)
+
+
+def centreline(
+    image: NDArray[np.generic],
+    scale_um_per_px: tuple[float, float],
+    outer_diameter_um: float,
+    roi: Box | None,
+    exclude_circle: tuple[tuple[float, float], float] | None,
+    who: str,
+) -> tuple[TubeStrip, F64, F64]:
+    """The tube's cross-sections every pixel along it and its fitted centreline ``p + s t`` (um):
+    a coarse line, a wide search every 2 px, then a fine one every px. What ``find_tube`` and
+    the tip locator both start from; ``who`` names the caller in errors."""
     img = np.asarray(image)
     if img.ndim != 2 or min(img.shape) < 16:
-        raise MeasurementError(f"find_tube needs a 2-D image of at least 16 x 16 px, got shape {img.shape}")
+        raise MeasurementError(f"{who} needs a 2-D image of at least 16 x 16 px, got shape {img.shape}")
     h_img, w_img = img.shape
     u0, v0, u1, v1 = (0, 0, w_img, h_img) if roi is None else roi
     box = (max(0, int(u0)), max(0, int(v0)), min(w_img, int(u1)), min(h_img, int(v1)))
@@ -113,7 +128,7 @@ def find_tube(
     p, t = coarse.fit()
     strip = TubeStrip(img32, geom, p, t, radius, 0.2 * radius, 1)
     p, t = strip.fit()
-    return strip.observe(p, t, direction_hint)
+    return strip, p, t
 
 
 def _no_tube(geom: TubeGeometry, why: str) -> MeasurementError:
@@ -188,7 +203,7 @@ class TubeStrip:
     def __init__(
         self, img: F32, geom: TubeGeometry, p: F64, t: F64, radius: float, search: float, step: int
     ) -> None:
-        self.geom, self.p, self.t, self.radius = geom, p, t, radius
+        self.img, self.geom, self.p, self.t, self.radius = img, geom, p, t, radius
         self.nrm = np.array([-t[1], t[0]])
         k = min(geom.kx, geom.ky)
         self.h = 0.5 * k
