@@ -90,6 +90,7 @@ def _parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("plugins", help="list step and device types with their parameters")
     pl.add_argument("--json", action="store_true", help="machine-readable output")
+    pl.add_argument("--markdown", action="store_true", help="the reference as Markdown (docs/reference.md)")
 
     sub.add_parser("schema", help="print the JSON Schema of recipes (for editors)")
 
@@ -98,6 +99,12 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
     rp.add_argument("--web-port", type=int, default=None, help="web viewer port (default: a free one)")
     rp.add_argument("--data-port", type=int, default=None, help="port serving the .rrd (default: a free one)")
+    nw = sub.add_parser(
+        "new", help="write a commented starting file", description="Write a commented file to start from."
+    )
+    nw.add_argument("kind", choices=["recipe"], help="what to write")
+    nw.add_argument("name", help="its name: the recipe's name and file name (NAME.yaml)")
+    nw.add_argument("--dir", type=Path, default=Path("."), help="where to write it (default: here)")
     an = sub.add_parser(
         "analyze",
         help="error budget of a pose measurement: worst case of +-e px and Monte-Carlo",
@@ -200,8 +207,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_plugins(args: argparse.Namespace) -> int:
-    from microalign.engine.reference import describe_plugins, format_plugins
+    from microalign.engine.reference import describe_plugins, format_plugins, markdown_reference
 
+    if args.markdown:
+        print(markdown_reference(_plugins(args.plugin).registry), end="")
+        return EXIT_OK
     info = describe_plugins(_plugins(args.plugin).registry)
     print(json.dumps(info, indent=2) if args.json else format_plugins(info))
     return EXIT_OK
@@ -237,6 +247,25 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 time.sleep(3600)
         except KeyboardInterrupt:
             pass
+    return EXIT_OK
+
+
+def cmd_new(args: argparse.Namespace) -> int:
+    import re
+
+    from microalign.engine.errors import MicroalignError
+    from microalign.engine.templates import recipe_template
+
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_.-]*", args.name):
+        raise MicroalignError(
+            f"{args.name!r} is not a usable recipe name: start with a letter; letters, digits, _ . - only"
+        )
+    path = args.dir / f"{args.name}.yaml"
+    if path.exists():
+        raise MicroalignError(f"{path} exists already; not overwritten (choose another name or delete it)")
+    args.dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(recipe_template(args.name), encoding="utf-8")
+    print(f"wrote {path}: try `microalign validate {path}` and `microalign run {path} --dry-run`")
     return EXIT_OK
 
 
@@ -286,6 +315,7 @@ COMMANDS = {
     "schema": cmd_schema,
     "replay": cmd_replay,
     "analyze": cmd_analyze,
+    "new": cmd_new,
 }
 
 

@@ -138,3 +138,49 @@ def test_unwritable_logs_folder_is_a_clear_error(recipe, tmp_path) -> None:
     assert (
         res.stderr.strip() == f"error: cannot create a run folder under {blocker / 'logs'}: Not a directory"
     )
+
+
+def test_the_committed_reference_is_current() -> None:
+    """docs/reference.md is `microalign plugins --markdown` with the built-in plugins only; when
+    a step or device type changes, regenerate it with that command."""
+    res = run_cli("plugins", "--markdown", MICROALIGN_DISABLE_PLUGIN_AUTOLOAD="1", MICROALIGN_PLUGINS="")
+    assert res.returncode == 0, res.stderr
+    committed = (ROOT / "docs" / "reference.md").read_text(encoding="utf-8")
+    assert res.stdout == committed, (
+        "docs/reference.md is stale: run "
+        "`MICROALIGN_DISABLE_PLUGIN_AUTOLOAD=1 microalign plugins --markdown > docs/reference.md`"
+    )
+    # every registered type is in it, with every parameter's description
+    for name in (
+        "focus",
+        "select",
+        "fit",
+        "measure",
+        "compute_alignment",
+        "rotate",
+        "verify",
+        "calibrate",
+        "sim.bench",
+    ):
+        assert f"### `{name}`" in committed
+
+
+def test_new_recipe_writes_a_commented_recipe_that_runs(tmp_path) -> None:
+    res = run_cli("new", "recipe", "first_try", "--dir", str(tmp_path))
+    assert res.returncode == 0, res.stderr
+    path = tmp_path / "first_try.yaml"
+    text = path.read_text()
+    assert text.count("\n#") >= 5 and "name: first_try" in text
+    assert run_cli("validate", str(path)).returncode == 0
+    out = run_cli("run", str(path), "--dry-run", "--json", "--no-rrd", "--logs", str(tmp_path / "logs"))
+    assert out.returncode == 0, out.stderr
+    assert out.json()["status"] == "succeeded" and set(out.json()["outputs"]) == {"focus_um", "mean_grey"}
+
+
+def test_new_recipe_refuses_to_overwrite_or_a_bad_name(tmp_path) -> None:
+    (tmp_path / "taken.yaml").write_text("keep me")
+    res = run_cli("new", "recipe", "taken", "--dir", str(tmp_path))
+    assert res.returncode == 1 and "exists already; not overwritten" in res.stderr
+    assert (tmp_path / "taken.yaml").read_text() == "keep me"
+    res = run_cli("new", "recipe", "../escape", "--dir", str(tmp_path))
+    assert res.returncode == 1 and "'../escape' is not a usable recipe name" in res.stderr

@@ -51,7 +51,7 @@ class CalibrateParams(Model):
         30.0,
         gt=0,
         le=500,
-        description="Size of the pattern: moves of +-step in x and y, +step and +3 step in z.",
+        description="Size of the pattern: the centre and the corners of a box of +-step.",
     )
     origin_um: Vec3 = Field(
         (0.0, 0.0, 60.0),
