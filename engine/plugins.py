@@ -71,7 +71,9 @@ def load_plugins(extra: Iterable[str] = (), *, builtins: Iterable[str] | None = 
     names = [n.strip() for n in os.environ.get(EXTRA_PLUGINS_ENV, "").split(",") if n.strip()]
     for name in [*names, *extra]:
         if pm.get_plugin(name) is None:
-            pm.register(_import(name, f"from {EXTRA_PLUGINS_ENV} or -p"), name=name)
+            module = _import(name, f"from {EXTRA_PLUGINS_ENV} or -p")
+            if not pm.is_registered(module):  # already loaded through its entry point
+                pm.register(module, name=name)
     try:
         pm.check_pending()
     except pluggy.PluginValidationError as exc:

@@ -77,11 +77,16 @@ class DeviceType:
 
 
 def device_refs(model: type[BaseModel]) -> Iterator[tuple[str, DeviceRef]]:
-    """The ``(field name, DeviceRef)`` pairs of a Params model."""
+    """The ``(field name, DeviceRef)`` pairs of a Params model; an optional device field may be
+    written ``Annotated[str, DeviceRef(X)] | None`` as well as ``Annotated[str | None, ...]``."""
     for fname, info in model.model_fields.items():
-        for meta in info.metadata:
+        metas = list(info.metadata)
+        for arg in getattr(info.annotation, "__args__", ()) or ():  # inside an Optional union
+            metas += [m for m in getattr(arg, "__metadata__", ()) if isinstance(m, DeviceRef)]
+        for meta in metas:
             if isinstance(meta, DeviceRef):
                 yield fname, meta
+                break
 
 
 def _first_line(obj: object) -> str:

@@ -86,3 +86,36 @@ def test_public_names_resolve_lazily() -> None:
         assert getattr(engine, name) is not None
     with pytest.raises(AttributeError, match="has no attribute 'nope'"):
         _ = engine.nope
+
+
+def test_an_optional_device_field_is_checked_whichever_way_it_is_written(tmp_path) -> None:
+    """``Annotated[str, DeviceRef(Camera)] | None`` (fit's camera) names a device like the rest."""
+    from support import run_cli
+
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text(
+        "name: r\ndevices:\n  bench: {use: sim.bench}\nsteps:\n"
+        "  - {id: f, use: fit, with: {points: [[0, 0], [1, 0], [0, 1]], model: circle, camera: nowhere}}\n"
+    )
+    res = run_cli("validate", str(recipe))
+    assert res.returncode == 2
+    assert f"{recipe}:5:87: step 'f': no device named 'nowhere'" in res.stderr
+
+
+def test_a_plugin_named_with_p_that_its_entry_point_loaded_already_is_not_loaded_twice(monkeypatch) -> None:
+    """An installed plugin is registered under its entry-point name; naming its module with
+    ``-p`` as well (a developer's habit) must not fail with "already registered"."""
+    import pluggy
+    import toy_plugin
+
+    from microalign.engine.plugins import load_plugins
+
+    def entry_points(self, group, name=None):  # what an installed package's entry point does
+        self.register(toy_plugin, name="toy-entry-point")
+        return 1
+
+    monkeypatch.delenv("MICROALIGN_DISABLE_PLUGIN_AUTOLOAD", raising=False)
+    monkeypatch.setattr(pluggy.PluginManager, "load_setuptools_entrypoints", entry_points)
+    plugins = load_plugins(["toy_plugin"])
+    assert "toy.add" in plugins.registry.steps
+    assert plugins.pm.get_plugin("toy_plugin") is None  # not registered a second time
