@@ -400,7 +400,7 @@ class _Checker:
         dynamic = {tp for tp, _ in templates} | {b for b in self.broken if b[: len(base)] == base}
         model = self.validate(
             kind.params,
-            item.with_,
+            tree if not templates else item.with_,  # without templates, with $${ unescaped
             base,
             what=f"step {item.id!r} ({item.use})",
             skip=_skip_within(base, dynamic),

@@ -5,7 +5,8 @@
 # [n o a] kept a rotation gives each camera's axes and scales, with their uncertainties.
 # The result is written to the run's folder as calibration.yaml; use it with
 #
-#   microalign run recipes/align_tube_to_hole.yaml --set calibration=logs/<run>/calibration.yaml
+#   microalign run recipes/align_tube_to_hole.yaml --set calibration=$PWD/logs/<run>/calibration.yaml
+# (a relative path is taken from the recipe's folder, as the recipe's own calibration: is)
 #
 # The recipe's own calibration (the paper's) is only the prior that says where the tip will be
 # in focus after each move.

@@ -184,3 +184,32 @@ def test_new_recipe_refuses_to_overwrite_or_a_bad_name(tmp_path) -> None:
     assert (tmp_path / "taken.yaml").read_text() == "keep me"
     res = run_cli("new", "recipe", "../escape", "--dir", str(tmp_path))
     assert res.returncode == 1 and "'../escape' is not a usable recipe name" in res.stderr
+
+
+def test_a_literal_dollar_brace_in_a_step_without_references(tmp_path) -> None:
+    """``$${`` writes a literal ``${`` also where the step's parameters hold no reference."""
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text(
+        'name: r\nsteps:\n  - {id: m, use: message, with: {text: "costs $${vars.n}"}}\noutputs:\n  t: ${m.text}\n'
+    )
+    res = run_cli("run", str(recipe), "--json", "--no-rrd", "--logs", str(tmp_path / "logs"))
+    assert res.json()["outputs"]["t"] == "costs ${vars.n}"
+
+
+def test_a_reader_that_leaves_early_is_not_an_error() -> None:
+    """``microalign schema | head -1``: the broken pipe ends the command quietly."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "microalign.engine.cli", "schema"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=ROOT,
+        env=cli_env(),
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    first = proc.stdout.read(1)
+    proc.stdout.close()  # the reader leaves, as head does
+    with proc.stderr:
+        err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 0
+    assert first == b"{"
+    assert "internal error" not in err and "Traceback" not in err
