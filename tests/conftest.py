@@ -1,5 +1,5 @@
-"""Shared fixtures: the plugin registry with the test plugin, CLI runs in a real process, and a
-guard that fails any test leaking threads."""
+"""Shared fixtures: the plugin registry with the test plugin, CLI runs in a real process, a
+guard that fails any test leaking threads, and deterministic property tests."""
 
 from __future__ import annotations
 
@@ -9,9 +9,16 @@ import threading
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 from support import run_cli
 
 from microalign.engine.viewer import rerun_executable
+
+# Property tests draw the same examples on every run, so that CI cannot pass or fail by luck;
+# HYPOTHESIS_PROFILE=explore draws new ones (and keeps what fails in .hypothesis/) to hunt bugs.
+settings.register_profile("microalign", derandomize=True, deadline=None, print_blob=True)
+settings.register_profile("explore", deadline=None, max_examples=500)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "microalign"))
 
 
 @pytest.fixture

@@ -71,7 +71,10 @@ def levenberg_marquardt(
                 dx = np.linalg.solve(jtj + lam * np.diag(diag), -g)
             except np.linalg.LinAlgError:
                 dx = np.full_like(x, np.nan)
-            small = bool(np.all(np.abs(dx) <= xtol * (np.abs(x) + xtol)))
+            # the parameters are of unit scale (the points are normalised): a step below xtol
+            # relative to max(|x|, 1) is as good as none; relative to |x| alone, a parameter at
+            # zero (an angle, a centre) would never let the iteration stop
+            small = bool(np.all(np.abs(dx) <= xtol * (np.abs(x) + 1.0)))
             trial = fun(x + dx) if np.all(np.isfinite(dx)) else None
             if trial is not None and float(trial[0] @ trial[0]) <= cost:
                 x, (r, jac) = x + dx, trial
