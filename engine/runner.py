@@ -268,7 +268,9 @@ class Runner:
         elif isinstance(exc, StepTimeout):
             status, message = "timeout", f"step {step.id!r} ran over its timeout_s={step.timeout_s}"
         elif isinstance(exc, (DeviceError, MeasurementError, RecipeError, MicroalignError)):
-            message = f"step {step.id!r} ({step.kind.name}): {exc}"
+            text = str(exc)
+            own = f"step {step.id!r}: "  # the context's own errors name the step already
+            message = f"step {step.id!r} ({step.kind.name}): {text.removeprefix(own)}"
         else:
             message = (
                 f"step {step.id!r} ({step.kind.name}): internal error in plugin "

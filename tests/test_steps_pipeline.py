@@ -318,3 +318,13 @@ def test_focus_lands_on_the_equator(tmp_path, plugins) -> None:
     # within a tenth of the depth of field of the truth, and the stage left there
     assert abs(out["best_um"] - truth["cameras"]["L"]["focus_equator_um"]) <= 0.1 * truth["depth_of_field_um"]
     assert truth["cameras"]["L"]["focus_um"] == pytest.approx(out["best_um"])
+
+
+def test_a_step_error_names_the_step_once(tmp_path, plugins) -> None:
+    body = """
+    steps:
+      - {id: m, use: measure, with: {cameras: {L: {from_px: [0, 0], to_px: [16, -623]}, top: {from_px: [0, 0], to_px: [1, 2]}}}}
+    """
+    message = error(run(tmp_path, plugins, body))
+    assert message.startswith("step 'm' (measure): the calibration file ")
+    assert message.count("step 'm'") == 1
