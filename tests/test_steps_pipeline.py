@@ -328,3 +328,23 @@ def test_a_step_error_names_the_step_once(tmp_path, plugins) -> None:
     message = error(run(tmp_path, plugins, body))
     assert message.startswith("step 'm' (measure): the calibration file ")
     assert message.count("step 'm'") == 1
+
+
+@pytest.mark.parametrize(
+    ("raised", "moved_back"),
+    [(None, True), ("MeasurementError", True), ("RunAborted", False), ("StepTimeout", False)],
+)
+def test_a_stage_is_put_back_unless_the_run_is_stopping(raised, moved_back) -> None:
+    """A focus stack returns its stage to where it was, even when the detector fails; when the
+    run is aborted or timed out, nothing moves any more (the engine stops every device)."""
+    from microalign.engine import errors
+    from microalign.plugins.steps.common import put_back
+
+    moves: list[str] = []
+    try:
+        with put_back(lambda: moves.append("back")):
+            if raised:
+                raise getattr(errors, raised)("stop")
+    except errors.MicroalignError:
+        pass
+    assert (moves == ["back"]) is moved_back

@@ -27,7 +27,7 @@ from pydantic import Field
 from microalign.engine import DeviceRef, StepContext, hookimpl, step
 from microalign.engine.errors import MeasurementError, MicroalignError
 from microalign.engine.protocols import Camera, FocusStage, Manipulator
-from microalign.plugins.steps.common import Model, Region, Vec3, camera_model, scales
+from microalign.plugins.steps.common import Model, Region, Vec3, camera_model, put_back, scales
 
 DEFAULT_SEARCH = [70.0 + 20.0 * k for k in range(12)]
 
@@ -115,7 +115,7 @@ def calibrate(ctx: StepContext, params: CalibrateParams) -> CalibrateOutputs:
     home = np.asarray(manip.position_um(), dtype=float)
     start = home + np.asarray(params.origin_um, dtype=float)
     results: dict[str, Any] = {}
-    try:
+    with put_back(lambda: manip.move_to(tuple(float(c) for c in home))):  # type: ignore[arg-type]
         manip.move_to(tuple(float(c) for c in start))  # type: ignore[arg-type]
         for r in rig.values():
             r.find_tip_focus(params.tip_search_um)
@@ -144,8 +144,6 @@ def calibrate(ctx: StepContext, params: CalibrateParams) -> CalibrateOutputs:
                 )
                 ctx.log.points(rig[name].spec.camera, f"tip_pass{k + 1}", np.array(seen[name]), radius_px=2.0)
                 ctx.log.scalar(f"calibration.{name}.rms_px", results[name].rms_px, "px")
-    finally:
-        manip.move_to(tuple(float(c) for c in home))  # type: ignore[arg-type]
     frames = sum(r.frames for r in rig.values())
     if ctx.run_dir is None:
         raise MicroalignError(f"step {ctx.step.id!r}: no run folder to write the calibration into")

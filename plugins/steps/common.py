@@ -8,6 +8,8 @@ in that file (``calibration: L``), loaded once per run and file version.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -15,7 +17,7 @@ from typing import TYPE_CHECKING, Annotated
 from pydantic import BaseModel, ConfigDict, Field
 
 from microalign.engine import StepContext
-from microalign.engine.errors import MeasurementError, MicroalignError
+from microalign.engine.errors import MeasurementError, MicroalignError, RunAborted, StepTimeout
 
 if TYPE_CHECKING:
     import numpy as np
@@ -30,6 +32,7 @@ __all__ = [
     "Region",
     "camera_model",
     "load_calibration_cached",
+    "put_back",
     "region_mask",
     "scales",
 ]
@@ -87,6 +90,21 @@ def region_mask(region: Region | None, shape: tuple[int, ...]) -> NDArray[np.boo
             f"the region {region.model_dump(exclude_none=True)} selects no pixel of the frame"
         )
     return mask
+
+
+@contextmanager
+def put_back(move_back: Callable[[], None]) -> Iterator[None]:
+    """Run the block, then ``move_back()`` (a stage to where it was) however the block ends,
+    except when the run is being aborted or timed out: then motion stops where it is, and the
+    engine stops every device."""
+    try:
+        yield
+    except (RunAborted, StepTimeout, KeyboardInterrupt):
+        raise
+    except BaseException:
+        move_back()
+        raise
+    move_back()
 
 
 _warned: set[tuple[Path, int]] = set()

@@ -29,7 +29,7 @@ from pydantic import Field, model_validator
 from microalign.engine import DeviceRef, StepContext, hookimpl, step
 from microalign.engine.errors import MeasurementError, MicroalignError
 from microalign.engine.protocols import Camera, FocusStage
-from microalign.plugins.steps.common import Model, Pixel, Region, scales
+from microalign.plugins.steps.common import Model, Pixel, Region, put_back, scales
 
 Detector = Literal["sphere_edge", "hole_position", "hole", "tube", "manual"]
 DEFAULT_STACKS: dict[str, list[float]] = {
@@ -136,15 +136,13 @@ class _Stack:
         """Grab a frame at each absolute position; the new frames and where they were taken."""
         home = self.stage.position_um()
         frames, at = [], []
-        try:
+        with put_back(lambda: self.stage.move_to(home)):
             for z in positions_um:
                 self.ctx.check_cancelled()
                 self.stage.move_to(z)
                 reading = self.stage.position_um()
                 frames.append(_grab(self.ctx, self.params, self.camera, {"focus_um": reading}))
                 at.append(reading)
-        finally:
-            self.stage.move_to(home)
         self.frames += frames
         self.positions += at
         return frames, at
