@@ -16,7 +16,13 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from microalign.engine.clock import Clock, FakeClock, RealClock
-    from microalign.engine.context import DeviceContext, StepContext, StepLogger
+    from microalign.engine.context import (
+        DeviceContext,
+        EmulationContext,
+        EmulatorOptions,
+        StepContext,
+        StepLogger,
+    )
     from microalign.engine.diagnostics import Problem, RecipeError
     from microalign.engine.errors import (
         DeviceError,
@@ -35,7 +41,7 @@ if TYPE_CHECKING:
 
 _EXPORTS = {
     "clock": ("Clock", "FakeClock", "RealClock"),
-    "context": ("DeviceContext", "StepContext", "StepLogger"),
+    "context": ("DeviceContext", "EmulationContext", "EmulatorOptions", "StepContext", "StepLogger"),
     "diagnostics": ("Problem", "RecipeError"),
     "errors": (
         "DeviceError",
@@ -61,6 +67,8 @@ __all__ = [
     "DeviceFault",
     "DeviceRef",
     "DeviceType",
+    "EmulationContext",
+    "EmulatorOptions",
     "FakeClock",
     "FitError",
     "LimitError",

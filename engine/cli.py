@@ -43,6 +43,12 @@ def _parser() -> argparse.ArgumentParser:
         help="use each device's fake (the simulated bench): no hardware moves",
     )
     r.add_argument(
+        "--emulate",
+        action="store_true",
+        help="a dry run whose serial devices use their real drivers, talking to protocol emulators"
+        " on pseudo-terminals that move the simulated bench",
+    )
+    r.add_argument(
         "--set",
         action="append",
         default=[],
@@ -99,6 +105,28 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
     rp.add_argument("--web-port", type=int, default=None, help="web viewer port (default: a free one)")
     rp.add_argument("--data-port", type=int, default=None, help="port serving the .rrd (default: a free one)")
+    em = sub.add_parser(
+        "emulate",
+        help="serve device protocols on pseudo-terminals (MP-285, Zaber) and print the ports",
+        description="Serve each named protocol on a pseudo-terminal backed by one simulated bench and "
+        "print its port; a driver opens the port as it would open /dev/ttyUSB0. Runs until Ctrl-C or "
+        "SIGTERM. Faults are KIND[@COMMAND][*TIMES] for one emulator: NAME:KIND..., e.g. mp285:silent@m.",
+    )
+    em.add_argument("protocols", nargs="+", metavar="NAME", help="what to emulate (mp285, zaber, ...)")
+    em.add_argument("--seed", type=int, default=1, help="the simulated bench's seed (default 1)")
+    em.add_argument(
+        "--fault", action="append", default=[], metavar="NAME:FAULT", help="inject a fault (repeatable)"
+    )
+    em.add_argument(
+        "--not-homed", action="store_true", help="Zaber axes start without a reference (flag WR) until homed"
+    )
+    em.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="multiply the time emulated moves take (default 1; 0: moves end at once)",
+    )
+    em.add_argument("--json", action="store_true", help="print the ports as one JSON object")
     nw = sub.add_parser(
         "new", help="write a commented starting file", description="Write a commented file to start from."
     )
@@ -191,7 +219,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     runner = Runner(
         compiled,
         Observers(plugins.pm),
-        dry_run=args.dry_run,
+        dry_run=args.dry_run or args.emulate,
+        emulate=args.emulate,
         logs_dir=logs,
         recording=recording,
         recipe_dir=args.recipe.resolve().parent,
@@ -248,6 +277,70 @@ def cmd_replay(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             pass
     return EXIT_OK
+
+
+def cmd_emulate(args: argparse.Namespace) -> int:
+    from microalign.engine.context import EmulatorOptions
+    from microalign.engine.errors import MicroalignError
+
+    plugins = _plugins(args.plugin)
+    known: dict[str, tuple[str, Any]] = {}
+    plugins.pm.hook.microalign_register_emulators(
+        register=lambda name, description, start: known.setdefault(name, (description, start))
+    )
+    unknown = [n for n in args.protocols if n not in known]
+    if unknown:
+        print(f"error: no emulator {unknown[0]!r}; known: {', '.join(sorted(known))}", file=sys.stderr)
+        return EXIT_USAGE
+    faults: dict[str, list[str]] = {}
+    for text in args.fault:
+        name, sep, fault = text.partition(":")
+        if not sep or name not in args.protocols:
+            print(
+                f"error: --fault {text!r}: write NAME:FAULT with NAME one of {args.protocols}",
+                file=sys.stderr,
+            )
+            return EXIT_USAGE
+        faults.setdefault(name, []).append(fault)
+    shared: dict[str, Any] = {}
+    served: dict[str, Any] = {}
+    stop = {"now": False}
+
+    def request_stop(signum: int, frame: object) -> None:
+        stop["now"] = True
+
+    signal.signal(signal.SIGTERM, request_stop)
+    try:
+        for name in dict.fromkeys(args.protocols):
+            options = EmulatorOptions(
+                tuple(faults.get(name, ())), args.seed, not args.not_homed, args.time_scale, shared
+            )
+            try:
+                served[name] = known[name][1](options)
+            except (ValueError, MicroalignError) as exc:
+                print(f"error: {name}: {exc}", file=sys.stderr)
+                return EXIT_USAGE
+        ports = {name: s.path for name, s in served.items()}
+        if args.json:
+            print(json.dumps(ports), flush=True)
+        else:
+            for name, path in ports.items():
+                print(f"{name}: {path}", flush=True)
+            print("serving until Ctrl-C", file=sys.stderr, flush=True)
+        while not stop["now"] and not all(_hung_up(s) for s in served.values()):
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for s in served.values():
+            s.close()
+    return EXIT_OK
+
+
+def _hung_up(served: Any) -> bool:
+    """Whether an emulator has closed its port (a ``hangup`` fault): then there is no more to serve."""
+    event = getattr(served, "hung_up", None)
+    return bool(event is not None and event.is_set())
 
 
 def cmd_new(args: argparse.Namespace) -> int:
@@ -309,6 +402,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {
+    "emulate": cmd_emulate,
     "run": cmd_run,
     "validate": cmd_validate,
     "plugins": cmd_plugins,

@@ -38,7 +38,7 @@ class Console:
 
     @hookimpl
     def microalign_run_started(self, run: RunInfo) -> None:
-        mode = " (dry run)" if run.dry_run else ""
+        mode = " (dry run, serial devices emulated)" if run.emulated else " (dry run)" if run.dry_run else ""
         print(f"running {run.recipe_name}{mode}: {run.run_dir}", file=self.out, flush=True)
 
     @hookimpl

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -23,7 +24,7 @@ from microalign.engine.values import (
     Vector3D,
 )
 
-__all__ = ["DeviceContext", "StepContext", "StepLogger"]
+__all__ = ["DeviceContext", "EmulationContext", "EmulatorOptions", "StepContext", "StepLogger"]
 
 T = TypeVar("T")
 
@@ -197,3 +198,37 @@ class DeviceContext:
     def device(self, name: str, kind: type[T]) -> T:
         """Another device of the run, checked to be of ``kind`` (a Protocol or a class)."""
         return _lookup(self._devices, name, kind, f"device {self.name!r}")
+
+
+class EmulationContext:
+    """What a device type's emulator receives under ``run --emulate``.
+
+    ``shared`` holds emulators that several devices use (one per port of a daisy chain: the
+    first device on a port starts it, the others add their axes); ``on_close`` registers what to
+    do when the run ends (stop serving, close the pty), called after every device is closed.
+    """
+
+    def __init__(self, name: str, shared: dict[str, Any], closers: list[Callable[[], None]]) -> None:
+        self.name = name
+        self.shared = shared
+        self._closers = closers
+
+    def on_close(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` once the run's devices are closed (in reverse order of registration)."""
+        self._closers.append(fn)
+
+
+@dataclass(frozen=True)
+class EmulatorOptions:
+    """What ``microalign emulate`` gives each emulator it starts."""
+
+    faults: tuple[str, ...] = ()
+    """Faults to inject, each ``KIND[@COMMAND][*TIMES]``."""
+    seed: int = 1
+    """The simulated bench's seed."""
+    homed: bool = True
+    """Whether axes that need homing start homed."""
+    time_scale: float = 1.0
+    """Multiplies the time every emulated move takes (0: moves end at once)."""
+    shared: dict[str, Any] = field(default_factory=dict)
+    """Shared by the emulators of one command: they move one simulated bench."""

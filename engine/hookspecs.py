@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 import pluggy
 
 if TYPE_CHECKING:
+    from microalign.engine.context import EmulatorOptions
     from microalign.engine.registry import DeviceType, StepType
     from microalign.engine.run import RunInfo, StepInfo, StepResult
     from microalign.engine.values import LoggedValue
@@ -38,6 +39,15 @@ def microalign_register_steps(register: Callable[[StepType], None]) -> None:
 @hookspec
 def microalign_register_devices(register: Callable[[DeviceType | type], None]) -> None:
     """Register device types: call ``register(cls)`` once per class decorated with ``@device``."""
+
+
+@hookspec
+def microalign_register_emulators(
+    register: Callable[[str, str, Callable[[EmulatorOptions], Any]], None],
+) -> None:
+    """Register wire-protocol emulators for ``microalign emulate NAME``: call
+    ``register(name, description, start)``; ``start(options)`` serves on a pseudo-terminal and
+    returns an object with ``path`` (the port) and ``close()``."""
 
 
 @hookspec

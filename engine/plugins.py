@@ -37,6 +37,10 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "microalign.plugins.calibration",
     "microalign.plugins.recorder",
     "microalign.devices.sim.plugins",
+    "microalign.devices.serial.mp285",
+    "microalign.devices.serial.zaber",
+    "microalign.devices.serial.emulate",
+    "microalign.devices.opencv_camera",
 )
 AUTOLOAD_OFF_ENV = "MICROALIGN_DISABLE_PLUGIN_AUTOLOAD"
 EXTRA_PLUGINS_ENV = "MICROALIGN_PLUGINS"

@@ -67,6 +67,10 @@ class DeviceType:
     plugin: str = ""
     simulated: bool = False
     """A simulated device: usable by --dry-run as it is (no ``fake:`` needed)."""
+    emulator: Callable[[Any, Any, Any], Any] | None = None
+    """Under ``run --emulate``: ``emulator(params, fake, ctx)`` serves the device's wire protocol
+    backed by ``fake`` (the device's opened fake) and returns the params that point the real
+    driver at it; ``ctx`` is an :class:`~microalign.engine.context.EmulationContext`."""
 
     def provides(self, kind: type) -> bool:
         """Whether instances satisfy ``kind`` (a Protocol or a class)."""
@@ -105,12 +109,19 @@ def step(
     return wrap
 
 
-def device(name: str, *, params: type[BaseModel], simulated: bool = False) -> Callable[[type[T]], type[T]]:
+def device(
+    name: str,
+    *,
+    params: type[BaseModel],
+    simulated: bool = False,
+    emulator: Callable[[Any, Any, Any], Any] | None = None,
+) -> Callable[[type[T]], type[T]]:
     """Declare a device class; it stays a class (``cls(params, ctx)``) and gains ``device_type``.
-    ``simulated=True`` marks a device that dry runs may use as it is."""
+    ``simulated=True`` marks a device that dry runs may use as it is; ``emulator`` serves the
+    device's protocol for ``run --emulate`` (see :attr:`DeviceType.emulator`)."""
 
     def wrap(cls: type[T]) -> type[T]:
-        kind = DeviceType(name, cls, params, _first_line(cls), cls.__module__, simulated)
+        kind = DeviceType(name, cls, params, _first_line(cls), cls.__module__, simulated, emulator)
         cls.device_type = kind  # type: ignore[attr-defined]
         return cls
 

@@ -39,6 +39,8 @@ class RunInfo:
     recording: RecordingOptions = field(default_factory=RecordingOptions)
     cameras: tuple[str, ...] = ()
     """Names of the recipe's camera devices (for the recorder's layout)."""
+    emulated: bool = False
+    """A dry run whose serial devices use their real drivers on emulators (``--emulate``)."""
 
 
 @dataclass(frozen=True)

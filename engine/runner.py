@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 import traceback
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,7 +19,7 @@ from pydantic import BaseModel, ValidationError
 from microalign.engine import expr
 from microalign.engine.clock import Clock, RealClock
 from microalign.engine.compiled import Compiled, CompiledDevice, CompiledRepeat, CompiledStep
-from microalign.engine.context import DeviceContext, StepContext, StepLogger
+from microalign.engine.context import DeviceContext, EmulationContext, StepContext, StepLogger
 from microalign.engine.diagnostics import Diagnostics, RecipeError
 from microalign.engine.errors import (
     DeviceError,
@@ -67,8 +67,14 @@ class Runner:
         clock: Clock | None = None,
         recording: RecordingOptions | None = None,
         recipe_dir: Path | None = None,
+        emulate: bool = False,
     ) -> None:
         self.c = compiled
+        self.emulate = emulate and dry_run
+        """Under a dry run, serial devices use their real drivers on emulators (``--emulate``)."""
+        self.backing: dict[str, object] = {}
+        """The fakes that emulators move (``--emulate``), by device name."""
+        self.closers: list[Callable[[], None]] = []
         self.obs = observers
         self.dry_run = dry_run
         self.clock = clock or RealClock()
@@ -78,6 +84,7 @@ class Runner:
         self.outputs: dict[str, dict[str, Any]] = {}
         self.step_status: dict[str, str] = {}
         self.devices: dict[str, object] = {}
+        self.emulators: dict[str, Any] = {}
         self.seq = 0
         self.aborted = False
         self.error: dict[str, Any] | None = None
@@ -94,11 +101,18 @@ class Runner:
         self.record = RunRecord(run_dir)
         specs = self.c.devices["fake" if self.dry_run else "real"]
         cameras = tuple(n for n, d in specs.items() if d.kind.provides(Camera))
-        self.info = RunInfo(run_id, name, run_dir, self.dry_run, self.clock.wall(), self.recording, cameras)
+        self.info = RunInfo(
+            run_id, name, run_dir, self.dry_run, self.clock.wall(), self.recording, cameras, self.emulate
+        )
         src = self.c.source
         self.record.write_recipe(src.data, None if src.overrides else _read_text(src.file))
         self.record.event(
-            "run_created", run_id=run_id, recipe=name, dry_run=self.dry_run, file=self.c.source.file
+            "run_created",
+            run_id=run_id,
+            recipe=name,
+            dry_run=self.dry_run,
+            emulated=self.emulate,
+            file=self.c.source.file,
         )
         t0 = time.perf_counter()
         status: RunStatus = "failed"
@@ -142,15 +156,56 @@ class Runner:
         for name in _device_order(specs):
             spec = specs[name]
             ctx = DeviceContext(name, self.devices, self.clock, self.recipe_dir)
-            try:
-                dev = spec.kind.cls(spec.params, ctx)
-                self.devices[name] = dev
-                dev.open()
-            except MicroalignError:
-                raise
-            except Exception as exc:
-                raise DeviceError(name, "open", None, f"{type(exc).__name__}: {exc}") from exc
+            real = self.c.devices["real"].get(name) if self.emulate else None
+            if real is not None and real.kind.emulator is not None:
+                self.open_emulated(name, spec, real, ctx)
+                continue
+            self.devices[name] = self.open_device(name, spec, ctx)
             self.record.event("device_opened", device=name, type=spec.kind.name)
+
+    def open_device(self, name: str, spec: CompiledDevice, ctx: DeviceContext, params: Any = None) -> object:
+        """Build and open one device; an unexpected exception becomes a DeviceError naming it."""
+        try:
+            dev = spec.kind.cls(spec.params if params is None else params, ctx)
+        except MicroalignError:
+            raise
+        except Exception as exc:
+            raise DeviceError(name, "open", None, f"{type(exc).__name__}: {exc}") from exc
+        self.devices[name] = dev  # stopped and closed at the end even if open() fails
+        try:
+            dev.open()
+        except MicroalignError:
+            raise
+        except Exception as exc:
+            raise DeviceError(name, "open", None, f"{type(exc).__name__}: {exc}") from exc
+        return dev
+
+    def open_emulated(
+        self, name: str, fake: CompiledDevice, real: CompiledDevice, ctx: DeviceContext
+    ) -> None:
+        """``--emulate``: open the fake, serve the real driver's protocol backed by it, and open
+        the real driver on the emulator's port. Steps and other devices see the real driver."""
+        emulator = real.kind.emulator
+        if emulator is None:
+            raise MicroalignError(f"device {name!r} ({real.kind.name}) has no emulator")
+        backing = self.open_device(name, fake, ctx)
+        del self.devices[name]
+        self.backing[name] = backing
+        emulation = EmulationContext(name, self.emulators, self.closers)
+        try:
+            params = emulator(real.params, backing, emulation)
+        except MicroalignError:
+            raise
+        except Exception as exc:
+            raise DeviceError(name, "emulate", None, f"{type(exc).__name__}: {exc}") from exc
+        self.open_device(name, real, ctx, params)
+        self.record.event(
+            "device_opened",
+            device=name,
+            type=real.kind.name,
+            emulated_by=fake.kind.name,
+            port=getattr(params, "port", None),
+        )
 
     def truth(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -164,13 +219,22 @@ class Runner:
 
     def stop_devices(self) -> list[str]:
         problems: list[str] = []
-        for name, dev in reversed(list(self.devices.items())):
-            for action in ("stop", "close"):
-                try:
-                    getattr(dev, action)()
-                except Exception as exc:  # every device must get stop() and close()
-                    problems.append(f"{name}.{action}(): {type(exc).__name__}: {exc}")
-            self.record.event("device_closed", device=name)
+        for group in (self.devices, self.backing):
+            for name, dev in reversed(list(group.items())):
+                for action in ("stop", "close"):
+                    try:
+                        getattr(dev, action)()
+                    except Exception as exc:  # every device must get stop() and close()
+                        problems.append(f"{name}.{action}(): {type(exc).__name__}: {exc}")
+                self.record.event(
+                    "device_closed", device=name, **({"backing": True} if group is self.backing else {})
+                )
+        for close in reversed(self.closers):
+            try:
+                close()
+            except Exception as exc:  # an emulator that will not close must not lose the record
+                problems.append(f"closing an emulator: {type(exc).__name__}: {exc}")
+        self.closers.clear()
         return problems
 
     # ------------------------------------------------------------------ steps
@@ -365,6 +429,7 @@ class Runner:
             "run_dir": str(self.info.run_dir),
             "status": status,
             "dry_run": self.dry_run,
+            "emulated": self.emulate,
             "started_wall": self.info.started_wall,
             "duration_s": round(duration, 6),
             "steps_executed": self.seq,

@@ -1,13 +1,16 @@
-"""General-purpose steps every recipe can use: ``message``, ``wait`` and ``grab``."""
+"""General-purpose steps every recipe can use: ``message``, ``wait``, ``grab`` and ``move``."""
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from microalign.engine import DeviceRef, StepContext, hookimpl, step
-from microalign.engine.protocols import Camera
+from microalign.engine import DeviceRef, LimitError, StepContext, hookimpl, step
+from microalign.engine.protocols import Camera, Manipulator
+
+Vec3 = tuple[float, float, float]
 
 
 class _Model(BaseModel):
@@ -69,8 +72,70 @@ def grab(ctx: StepContext, params: GrabParams) -> GrabOutputs:
     return GrabOutputs(width_px=int(width), height_px=int(height), mean=float(frame.image.mean()))
 
 
+class MoveParams(_Model):
+    manipulator: Annotated[str, DeviceRef(Manipulator)] = Field(description="The manipulator to move.")
+    to: Vec3 | None = Field(None, description="Absolute target (um, manipulator frame).")
+    by: Vec3 | None = Field(None, description="Relative displacement (um).")
+    along: Vec3 | None = Field(
+        None, description="Direction to move along (normalised here); the distance is distance_um."
+    )
+    distance_um: float | None = Field(
+        None, description="How far to move along 'along' (um; negative: backwards)."
+    )
+
+    @model_validator(mode="after")
+    def _one_target(self) -> MoveParams:
+        given = [k for k in ("to", "by", "along") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(f"give exactly one of to, by or along (got {', '.join(given) or 'none'})")
+        if (self.along is None) != (self.distance_um is None):
+            raise ValueError("along and distance_um go together")
+        if self.along is not None and math.hypot(*self.along) == 0:
+            raise ValueError("along is the zero vector: it has no direction")
+        return self
+
+
+class MoveOutputs(_Model):
+    position_um: Vec3 = Field(description="The position read back after the move (um).")
+    moved_um: float = Field(description="Distance between the positions before and after (um).")
+
+
+@step("move", params=MoveParams, outputs=MoveOutputs)
+def move(ctx: StepContext, params: MoveParams) -> MoveOutputs:
+    """Move a manipulator to a position, by a displacement, or along a direction; the target is
+    checked against the manipulator's limits before anything moves."""
+    dev = ctx.device(params.manipulator, Manipulator)
+    start = dev.position_um()
+    if params.to is not None:
+        delta = (params.to[0] - start[0], params.to[1] - start[1], params.to[2] - start[2])
+    elif params.along is not None and params.distance_um is not None:
+        norm = math.hypot(*params.along)
+        dx, dy, dz = (v / norm * params.distance_um for v in params.along)
+        delta = (dx, dy, dz)
+    else:
+        delta = params.by or (0.0, 0.0, 0.0)
+    target = (start[0] + delta[0], start[1] + delta[1], start[2] + delta[2])
+    for axis, value, (lo, hi) in zip("xyz", target, dev.limits_um(), strict=True):
+        if not lo <= value <= hi:
+            raise LimitError(
+                params.manipulator,
+                "move",
+                None,
+                f"{axis} = {value:.2f} um is outside [{lo:g}, {hi:g}]; nothing moved",
+            )
+    dev.move_to(target)
+    end = dev.position_um()
+    moved = math.dist(start, end)
+    ctx.log.text(
+        f"{params.manipulator}: moved {moved:.2f} um to ({end[0]:.2f}, {end[1]:.2f}, {end[2]:.2f}) um"
+    )
+    ctx.log.scalar(f"{params.manipulator}/moved_um", moved, "um")
+    return MoveOutputs(position_um=end, moved_um=moved)
+
+
 @hookimpl
 def microalign_register_steps(register) -> None:  # type: ignore[no-untyped-def]
     register(message)
     register(wait)
     register(grab)
+    register(move)
