@@ -67,11 +67,12 @@ def start_zaber(options: EmulatorOptions) -> PtyEmulator:
     """A Zaber chain: device 1 the platform (axis 1 theta_x, axis 2 theta_y), devices 2 and 3
     the focus stages of cameras L and R."""
     from microalign.devices.serial.emulators.zaber import bench_emulator
+    from microalign.engine.protocols import FocusStage, Platform
 
     devices = _bench(options)
     emulator = bench_emulator(
-        devices["platform"],
-        {2: devices["focus_L"], 3: devices["focus_R"]},
+        cast(Platform, devices["platform"]),
+        {2: cast(FocusStage, devices["focus_L"]), 3: cast(FocusStage, devices["focus_R"])},
         faults=_faults(options),
         homed=options.homed,
     )

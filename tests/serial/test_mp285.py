@@ -60,7 +60,7 @@ def test_velocity_word_carries_the_resolution_in_bit_15() -> None:
     assert encode_velocity(1000, fine=False) == b"V" + struct.pack("<H", 1000) + b"\r"
     assert encode_velocity(1000, fine=True)[1:3] == struct.pack("<H", 1000 | 0x8000)
     for bad in (0, 0x8000, -5):
-        with pytest.raises(ValueError, match="outside 1..32767"):
+        with pytest.raises(ValueError, match=r"outside 1\.\.32767"):
             encode_velocity(bad, fine=False)
 
 

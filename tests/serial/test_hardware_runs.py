@@ -1,0 +1,205 @@
+"""Whole runs through the real drivers against emulators in another process.
+
+``microalign emulate`` serves the protocol on a pseudo-terminal in its own process;
+``microalign run`` opens that port as it would open a controller's. Each injected fault must end
+the run ``failed`` (an operator's Ctrl-C: ``aborted``) with the DeviceError naming the device,
+the command and what came back, every device stopped and closed, and the record whole.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from support import ROOT, cli_env, run_cli
+
+from microalign.devices.serial.mp285 import MP285, MP285Params
+from microalign.engine.clock import RealClock
+from microalign.engine.context import DeviceContext
+
+MOVE = ROOT / "tests" / "fixtures" / "hardware" / "move.yaml"
+
+
+class Emulator:
+    """``microalign emulate NAMES...`` in a child process; ``ports`` from its JSON line."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "microalign.engine.cli", "emulate", *args, "--json"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=cli_env(),
+            cwd=ROOT,
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line:
+            raise AssertionError(f"the emulator did not start: {self.proc.communicate()[1]}")
+        self.ports: dict[str, str] = json.loads(line)
+
+    def close(self) -> str:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        _, err = self.proc.communicate(timeout=10)
+        return err
+
+
+@pytest.fixture
+def emulate() -> Iterator[type[Emulator]]:
+    started: list[Emulator] = []
+
+    class Started(Emulator):
+        def __init__(self, *args: str) -> None:
+            super().__init__(*args)
+            started.append(self)
+
+    try:
+        yield Started
+    finally:
+        for emu in started:
+            emu.close()
+
+
+def read_events(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+
+
+def assert_record_whole(run_dir: Path, status: str, devices: set[str]) -> dict:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == status
+    events = read_events(run_dir)
+    assert events[0]["event"] == "run_created"
+    assert events[-1]["event"] == "run_finished" and events[-1]["status"] == status
+    closed = {e["device"] for e in events if e["event"] == "device_closed"}
+    assert closed == devices
+    assert (run_dir / "recipe.resolved.yaml").is_file()
+    return summary
+
+
+def position(port: str) -> tuple[float, float, float]:
+    dev = MP285(MP285Params(port=port), DeviceContext("probe", {}, RealClock(), Path(".")))
+    dev.open()
+    try:
+        return dev.position_um()
+    finally:
+        dev.close()
+
+
+def test_a_move_through_the_real_driver_moves_the_emulated_bench(emulate, tmp_path: Path) -> None:
+    emu = emulate("mp285", "--time-scale", "0")
+    port = emu.ports["mp285"]
+    x0, y0, z0 = position(port)
+    out = run_cli(
+        "run",
+        str(MOVE),
+        "--set",
+        f"vars.port={port}",
+        "--set",
+        "vars.dx_um=-42.5",
+        "--logs",
+        str(tmp_path),
+        "--json",
+    )
+    assert out.returncode == 0, out.stderr
+    result = out.json()
+    assert result["steps"]["there"]["moved_um"] == pytest.approx(42.5, abs=0.03)
+    assert position(port) == pytest.approx((x0 - 42.5, y0, z0), abs=0.021)
+    assert_record_whole(Path(result["run_dir"]), "succeeded", {"manipulator"})
+
+
+RUN_FAULTS = [
+    # (fault, the error's text after "device 'manipulator': ")
+    ("silent@m", r"m \(move to .* um\): the move did not finish within 0.6 s"),
+    ("stall@m", r"m \(move to .* um\): the move did not finish within 0.6 s"),
+    ("error@m", r"m \(move to .* um\): the controller replied error '4' \(bad command\) \(got b'4\\r'\)"),
+    ("interrupt@m", r"m \(move to .* um\): the controller replied error '=' \(move interrupted\)"),
+    ("hangup@m", r"m \(move to .* um\): the port closed .*is the device still connected\?"),
+    ("garbled@c*2", r"c \(get position\): garbled position reply: the reply does not end in CR"),
+    ("short@c*2", r"c \(get position\): short reply: 6 of 13 bytes \(got b'"),
+    ("silent@a", r"a \(absolute mode\): no reply within 0.5 s"),
+    ("late@s", r"s \(status\): garbled status block: the reply does not end in CR"),
+]
+
+
+@pytest.mark.parametrize(("fault", "message"), RUN_FAULTS, ids=[f[0] for f in RUN_FAULTS])
+def test_a_fault_fails_the_run_with_devices_stopped_and_the_record_whole(
+    emulate, tmp_path: Path, fault: str, message: str
+) -> None:
+    emu = emulate("mp285", "--time-scale", "1", "--fault", f"mp285:{fault}")
+    out = run_cli(
+        "run", str(MOVE), "--set", f"vars.port={emu.ports['mp285']}", "--logs", str(tmp_path), "--json"
+    )
+    assert out.returncode == 1, out.stderr
+    result = out.json()
+    assert result["status"] == "failed"
+    import re
+
+    assert re.search(r"device 'manipulator': " + message, result["error"]["message"]), result["error"]
+    assert "Traceback" not in out.stderr
+    assert_record_whole(Path(result["run_dir"]), "failed", {"manipulator"})
+
+
+def test_a_port_in_use_fails_the_run_before_any_step(emulate, tmp_path: Path) -> None:
+    emu = emulate("mp285")
+    port = emu.ports["mp285"]
+    holder = MP285(MP285Params(port=port), DeviceContext("holder", {}, RealClock(), Path(".")))
+    holder.open()
+    try:
+        out = run_cli("run", str(MOVE), "--set", f"vars.port={port}", "--logs", str(tmp_path), "--json")
+    finally:
+        holder.close()
+    assert out.returncode == 1
+    result = out.json()
+    assert result["error"]["message"] == (
+        f"device 'manipulator': open {port}: the port is in use by another program (or another device of this run)"
+    )
+    assert_record_whole(Path(result["run_dir"]), "failed", {"manipulator"})
+
+
+def test_ctrl_c_during_a_move_interrupts_the_controller(emulate, tmp_path: Path) -> None:
+    emu = emulate("mp285", "--time-scale", "1")
+    port = emu.ports["mp285"]
+    x0 = position(port)[0]
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "microalign.engine.cli",
+            "run",
+            str(MOVE),
+            "--set",
+            f"vars.port={port}",
+            "--set",
+            "vars.dx_um=3000",
+            "--logs",
+            str(tmp_path),
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=cli_env(),
+        cwd=ROOT,
+    )
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:  # wait until the move is under way
+        runs = list(tmp_path.glob("*/events.jsonl"))
+        if runs and '"step_started"' in runs[0].read_text():
+            break
+        time.sleep(0.05)
+    time.sleep(0.8)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 130, stderr
+    result = json.loads(stdout)
+    assert result["status"] == "aborted"
+    assert_record_whole(Path(result["run_dir"]), "aborted", {"manipulator"})
+    x = position(port)[0]
+    assert x0 + 300 < x < x0 + 2700  # stopped where the interrupt byte caught it: 3 s of travel asked
