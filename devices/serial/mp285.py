@@ -219,15 +219,23 @@ class MP285:
             raise
 
     def stop(self) -> None:
-        """Send the interrupt byte (a move in progress halts) and drain the reply; never raises."""
+        """Send the interrupt byte (a move in progress halts) and drain the reply; never raises.
+
+        The byte goes out at once, even while a move holds the lock (it is the one byte that may
+        be sent during a move); the reply is drained only once the move's wait has let go.
+        """
         if not self._link.is_open:
             return
         try:
             self._link.write(INTERRUPT, "interrupt")
-            got = self._link.read_for(0.2, "interrupt")
-            if got:
-                log.info("%s: interrupt answered %r", self._name, got)
-        except DeviceError as exc:
+            if self._link.lock.acquire(timeout=1.0):
+                try:
+                    got = self._link.read_for(0.2, "interrupt") if self._link.is_open else b""
+                finally:
+                    self._link.lock.release()
+                if got:
+                    log.info("%s: interrupt answered %r", self._name, got)
+        except Exception as exc:  # stop() must never raise: the engine is ending the run
             log.warning("%s: stop: %s", self._name, exc)
 
     def close(self) -> None:

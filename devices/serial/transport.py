@@ -176,8 +176,8 @@ class SerialLink:
                     else f"timed out after {wait:g} s waiting for {what}"
                 )
                 raise ReplyTimeout(self.device, command, buf or None, reason)
-            port.timeout = min(left, 0.25)
             try:
+                port.timeout = min(left, 0.25)  # pyserial reconfigures the port: it fails on a hang-up too
                 buf += port.read(n)
             except (OSError, serial.SerialException) as exc:
                 raise self._closed(command, buf, exc) from None

@@ -9,6 +9,7 @@ the command and what came back, every device stopped and closed, and the record 
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -139,8 +140,6 @@ def test_a_fault_fails_the_run_with_devices_stopped_and_the_record_whole(
     assert out.returncode == 1, out.stderr
     result = out.json()
     assert result["status"] == "failed"
-    import re
-
     assert re.search(r"device 'manipulator': " + message, result["error"]["message"]), result["error"]
     assert "Traceback" not in out.stderr
     assert_record_whole(Path(result["run_dir"]), "failed", {"manipulator"})
@@ -203,3 +202,44 @@ def test_ctrl_c_during_a_move_interrupts_the_controller(emulate, tmp_path: Path)
     assert_record_whole(Path(result["run_dir"]), "aborted", {"manipulator"})
     x = position(port)[0]
     assert x0 + 300 < x < x0 + 2700  # stopped where the interrupt byte caught it: 3 s of travel asked
+
+
+def test_emulate_prints_each_port_and_serves_until_terminated() -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "microalign.engine.cli", "emulate", "mp285"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=cli_env(),
+        cwd=ROOT,
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    name, _, port = line.strip().partition(": ")
+    assert name == "mp285" and Path(port).exists()
+    assert position(port)  # a driver opens it like a controller's port
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0
+    assert "serving until Ctrl-C" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["nonesuch"], "error: no emulator 'nonesuch'; known: mp285, zaber"),
+        (
+            ["mp285", "--fault", "silent@m"],
+            "error: --fault 'silent@m': write NAME:FAULT with NAME one of ['mp285']",
+        ),
+        (["mp285", "--fault", "mp285:wobble"], "error: mp285: unknown fault 'wobble'; known: silent, short,"),
+        (
+            ["mp285", "--fault", "mp285:silent@m*x"],
+            "error: mp285: fault 'silent@m*x': the count after '*' must be",
+        ),
+    ],
+)
+def test_emulate_refuses_bad_arguments(args: list[str], message: str) -> None:
+    out = run_cli("emulate", *args, timeout=30)
+    assert out.returncode == 2
+    assert out.stderr.startswith(message), out.stderr

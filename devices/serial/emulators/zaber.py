@@ -1,0 +1,433 @@
+"""A Zaber ASCII daisy chain on a pseudo-terminal, backed by simulated stages.
+
+:class:`ZaberEmulator` answers ``/DEV AXIS [ID] command`` lines (terminated by LF, CR or CRLF)
+with ``@01 1 [ID] OK IDLE -- data`` CRLF replies for every device added to it. Each axis is
+backed by an object satisfying an engine Protocol (a :class:`~microalign.engine.protocols.FocusStage`
+or one axis of a :class:`~microalign.engine.protocols.Platform`) through a linear unit mapping
+``value = offset + steps * unit_per_step``; a move takes ``distance / speed_steps_per_s`` (BUSY
+until then) and moves the backend when it completes. The wire formatting here is written
+independently of the driver in ``devices/serial/zaber.py``, so a bug in one is not mirrored in
+the other.
+
+Behaviour modelled on the ASCII protocol manual (see PROTOCOLS.md):
+
+- address 0 is a broadcast (every device answers, in address order); a command for an address
+  that is not on the chain gets no answer; axis 0 is the whole device (``get pos`` answers every
+  axis, ``move``/``home``/``stop`` act on every axis); an axis the device lacks is ``RJ BADAXIS``;
+- commands: the empty command (status poll), ``get pos|resolution|limit.min|limit.max|
+  limit.cycle.dist``, ``move abs N``, ``move rel N``, ``home``, ``stop``, ``estop``,
+  ``warnings``, ``warnings clear``; anything else is ``RJ BADCOMMAND``; a missing or non-integer
+  number, or a target outside ``limit.min..limit.max``, is ``RJ BADDATA``;
+- the reply's flag is the highest-priority warning (F before W before N); a new move clears the
+  NI and FS flags of its axis, ``warnings clear`` clears all but WR/WH, a finished ``home``
+  clears WR/WH; ``stop`` mid-move leaves the axis where it was (interpolated) with flag NI;
+- a command carrying a checksum (``:CC``) is verified; one whose checksum is wrong is dropped
+  without a reply [?: the manual's behaviour is not in PROTOCOLS.md]. Replies carry checksums
+  when the emulator is built with ``checksums=True`` (as a device with ``comm.checksum 1``).
+
+Faults (:class:`~microalign.devices.serial.emulators.pty.Fault`) are matched on the command's
+first word (``move``, ``get``, ``home``, ``stop``, ``warnings``; ``poll`` for the empty
+command): ``error`` answers ``RJ BADDATA`` without executing; ``interrupt`` and ``stall`` (taken
+only by ``move`` and ``home``) end the motion at half the distance with flag NI or FS;
+``silent``, ``short``, ``garbled``, ``stale``, ``late`` and ``hangup`` execute the command and
+then alter (or drop) the reply, as :meth:`PtyEmulator.reply` does.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from microalign.devices.serial.emulators.pty import Fault, PtyEmulator
+from microalign.engine.errors import MicroalignError
+from microalign.engine.protocols import FocusStage, Platform
+
+__all__ = [
+    "DEFAULT_CYCLE_DIST",
+    "DEFAULT_DEG_PER_STEP",
+    "DEFAULT_UM_PER_STEP",
+    "ZaberEmulator",
+    "bench_emulator",
+]
+
+log = logging.getLogger("microalign.devices.serial.emulators")
+
+DEFAULT_UM_PER_STEP = 0.047625
+"""Microstep size of a Zaber lead-screw stage at resolution 64 (um)."""
+DEFAULT_CYCLE_DIST = 1_536_000
+"""Microsteps per revolution of a Zaber rotary stage (``limit.cycle.dist``)."""
+DEFAULT_DEG_PER_STEP = 360.0 / DEFAULT_CYCLE_DIST
+"""Degrees per microstep for :data:`DEFAULT_CYCLE_DIST`."""
+RESOLUTION = 64
+FLAG_PRIORITY = ("FS", "FZ", "FD", "FO", "FQ", "FE", "WR", "WH", "WL", "WS", "NI", "NC", "NR")
+MOTION_FAULTS = ("interrupt", "stall")
+MAX_LINE = 1024
+
+
+def _checksum(body: str) -> str:
+    return f"{-sum(body.encode('ascii')) % 256:02X}"
+
+
+def _highest(flags: set[str]) -> str:
+    for flag in FLAG_PRIORITY:
+        if flag in flags:
+            return flag
+    return "--"
+
+
+@dataclass
+class _Motion:
+    start: int
+    target: int
+    t0: float
+    t1: float
+    flag: str | None
+    homing: bool
+
+    def at(self, now: float) -> int:
+        if now >= self.t1 or self.t1 <= self.t0:
+            return self.target
+        frac = max(0.0, (now - self.t0) / (self.t1 - self.t0))
+        return self.start + round((self.target - self.start) * frac)
+
+
+@dataclass
+class _Axis:
+    """One emulated axis: a backend value (um or deg) seen as microsteps."""
+
+    read: Callable[[], float]
+    write: Callable[[float], None]
+    unit_per_step: float
+    offset: float
+    limits: tuple[float, float]
+    cycle: int | None
+    flags: set[str] = field(default_factory=set)
+    motion: _Motion | None = None
+
+    def __post_init__(self) -> None:
+        lo, hi = self.limits
+        self.lo_steps = math.ceil((lo - self.offset) / self.unit_per_step - 1e-9)
+        self.hi_steps = math.floor((hi - self.offset) / self.unit_per_step + 1e-9)
+
+    def steps(self, now: float) -> int:
+        if self.motion is not None:
+            return self.motion.at(now)
+        return round((self.read() - self.offset) / self.unit_per_step)
+
+    def put(self, steps: int) -> None:
+        lo, hi = self.limits
+        value = min(max(self.offset + steps * self.unit_per_step, lo), hi)
+        try:
+            self.write(value)
+        except MicroalignError as exc:  # the backend refused: report it as a limit fault
+            log.warning("zaber emulator: backend refused %r: %s", value, exc)
+            self.flags.add("FE")
+
+
+class ZaberEmulator(PtyEmulator):
+    """A chain of Zaber ASCII devices served on a pty (see the module docstring).
+
+    ``faults`` are injected per command; ``homed=False`` makes every axis report WR until it
+    is homed; ``speed_steps_per_s`` sets how long moves take (None: they finish on the next
+    tick, a few ms); ``checksums=True`` appends a checksum to every reply.
+    """
+
+    name = "zaber emulator"
+
+    def __init__(
+        self,
+        faults: list[Fault] | None = None,
+        *,
+        homed: bool = True,
+        speed_steps_per_s: float | None = None,
+        checksums: bool = False,
+    ) -> None:
+        super().__init__(faults)
+        if speed_steps_per_s is not None and speed_steps_per_s <= 0:
+            raise ValueError(f"speed_steps_per_s must be positive, not {speed_steps_per_s}")
+        self.homed = homed
+        self.speed_steps_per_s = speed_steps_per_s
+        self.checksums = checksums
+        self.devices: dict[int, dict[int, _Axis]] = {}
+        self._buffer = b""
+
+    # ------------------------------------------------------------------ building the chain
+    def add_axis(
+        self,
+        address: int,
+        axis: int,
+        read: Callable[[], float],
+        write: Callable[[float], None],
+        unit_per_step: float,
+        offset: float,
+        limits: tuple[float, float],
+        cycle: int | None = None,
+    ) -> None:
+        """Add axis ``axis`` (1-9) to device ``address`` (1-99): ``read``/``write`` get and
+        set the backend value, ``value = offset + steps * unit_per_step``; ``limits`` (backend
+        units) give ``limit.min``/``limit.max``; ``cycle`` is ``limit.cycle.dist`` (rotary)."""
+        if not 1 <= address <= 99 or not 1 <= axis <= 9:
+            raise ValueError(f"address must be 1-99 and axis 1-9, not {address} and {axis}")
+        if not unit_per_step > 0:
+            raise ValueError(f"the step size must be positive, not {unit_per_step}")
+        with self._lock:
+            axes = self.devices.setdefault(address, {})
+            if axis in axes:
+                raise ValueError(f"device {address} already has an axis {axis}")
+            flags = set() if self.homed else {"WR"}
+            axes[axis] = _Axis(read, write, unit_per_step, offset, limits, cycle, flags)
+
+    def add_focus_stage(
+        self,
+        address: int,
+        stage: FocusStage,
+        um_per_step: float = DEFAULT_UM_PER_STEP,
+        offset_um: float = 0.0,
+        *,
+        axis: int = 1,
+    ) -> None:
+        """Serve ``stage`` (an opened focus stage) as axis ``axis`` of device ``address``."""
+        self.add_axis(
+            address, axis, stage.position_um, stage.move_to, um_per_step, offset_um, stage.limits_um()
+        )
+
+    def add_platform(
+        self,
+        address: int,
+        platform: Platform,
+        deg_per_step: float = DEFAULT_DEG_PER_STEP,
+        offset_deg: float = 0.0,
+        *,
+        x_axis: int = 1,
+        y_axis: int = 2,
+        y_address: int | None = None,
+        y_deg_per_step: float | None = None,
+        y_offset_deg: float | None = None,
+    ) -> None:
+        """Serve ``platform``: theta_x as axis ``x_axis`` and theta_y as axis ``y_axis`` of
+        device ``address`` (theta_y on ``y_address`` if given), both rotary with
+        ``limit.cycle.dist = round(360 / deg_per_step)``."""
+        lim_x, lim_y = platform.limits_deg()
+
+        def put_x(value: float) -> None:
+            platform.rotate_to((value, platform.angles_deg()[1]))
+
+        def put_y(value: float) -> None:
+            platform.rotate_to((platform.angles_deg()[0], value))
+
+        y_step = deg_per_step if y_deg_per_step is None else y_deg_per_step
+        y_off = offset_deg if y_offset_deg is None else y_offset_deg
+        for addr, ax, read, write, step, off, lim in (
+            (address, x_axis, lambda: platform.angles_deg()[0], put_x, deg_per_step, offset_deg, lim_x),
+            (
+                address if y_address is None else y_address,
+                y_axis,
+                lambda: platform.angles_deg()[1],
+                put_y,
+                y_step,
+                y_off,
+                lim_y,
+            ),
+        ):
+            self.add_axis(addr, ax, read, write, step, off, lim, round(360.0 / step))
+
+    # ------------------------------------------------------------------ bytes in
+    def feed(self, data: bytes) -> None:
+        """Split what arrived into lines (LF, CR or CRLF) and answer each."""
+        self._buffer += data
+        while True:
+            cut = [i for i in (self._buffer.find(b"\n"), self._buffer.find(b"\r")) if i >= 0]
+            if not cut:
+                break
+            line, self._buffer = self._buffer[: min(cut)], self._buffer[min(cut) + 1 :]
+            if line.strip():
+                self._handle(line)
+        if len(self._buffer) > MAX_LINE:
+            log.warning("%s: dropping %d bytes without a line end", self.name, len(self._buffer))
+            self._buffer = b""
+
+    def _handle(self, raw: bytes) -> None:
+        try:
+            text = raw.decode("ascii")
+        except UnicodeDecodeError:
+            log.warning("%s: ignoring a non-ASCII line %r", self.name, raw)
+            return
+        start = text.rfind("/")  # a '/' starts a new message: what came before is noise
+        if start < 0:
+            log.warning("%s: ignoring a line without '/': %r", self.name, raw)
+            return
+        body = text[start + 1 :]
+        if ":" in body:
+            body, _, cc = body.rpartition(":")
+            if cc.strip().upper() != _checksum(body):
+                log.warning("%s: dropping %r: bad checksum (expected %s)", self.name, raw, _checksum(body))
+                return
+        words = body.split()
+        nums: list[int] = []
+        while words and words[0].isdigit() and len(nums) < 3:
+            nums.append(int(words.pop(0)))
+        address = nums[0] if nums else 0
+        axis = nums[1] if len(nums) > 1 else 0
+        mid = nums[2] if len(nums) > 2 else None
+        targets = sorted(self.devices) if address == 0 else [address] if address in self.devices else []
+        if not targets:
+            log.info("%s: no device %d on the chain: no answer to %r", self.name, address, raw)
+            return
+        name = words[0] if words else "poll"
+        fault = self._take(name)
+        kind = fault.kind if fault is not None else ""
+        now = time.monotonic()
+        out = b""
+        for addr in targets:
+            if kind == "error":
+                out += self._line(addr, axis, mid, "RJ", now, "BADDATA")
+                continue
+            status, data = self._execute(addr, axis, words, now, kind if kind in MOTION_FAULTS else "")
+            out += self._line(addr, axis, mid, status, now, data)
+        if kind == "error":
+            self.send(out)
+        else:
+            self.reply(name, out, None if kind in MOTION_FAULTS else fault)
+
+    def _take(self, name: str) -> Fault | None:
+        motion = name in ("move", "home")
+        for fault in self.faults:
+            if fault.kind in MOTION_FAULTS and not motion:
+                continue
+            if fault.on is None or fault.on == name:
+                fault.times -= 1
+                if fault.times <= 0:
+                    self.faults.remove(fault)
+                log.info("%s: injecting fault %r on %r", self.name, fault.kind, name)
+                return fault
+        return None
+
+    def _line(self, address: int, axis: int, mid: int | None, status: str, now: float, data: str) -> bytes:
+        axes = self._axes(address, axis) or []
+        flags: set[str] = set()
+        for a in axes:
+            flags |= a.flags
+        busy = any(a.motion is not None for a in axes)
+        flag = _highest(flags)
+        body = f"{address:02d} {axis}" + ("" if mid is None else f" {mid:02d}")
+        body += f" {status} {'BUSY' if busy else 'IDLE'} {flag} {data}"
+        cc = f":{_checksum(body)}" if self.checksums else ""
+        return f"@{body}{cc}\r\n".encode("ascii")
+
+    def _axes(self, address: int, axis: int) -> list[_Axis] | None:
+        axes = self.devices[address]
+        if axis == 0:
+            return [axes[k] for k in sorted(axes)]
+        return [axes[axis]] if axis in axes else None
+
+    # ------------------------------------------------------------------ commands
+    def _execute(self, address: int, axis: int, words: list[str], now: float, fault: str) -> tuple[str, str]:
+        axes = self._axes(address, axis)
+        if axes is None:
+            return "RJ", "BADAXIS"
+        cmd, args = (words[0], words[1:]) if words else ("", [])
+        if cmd == "" or (cmd in ("stop", "estop", "home") and not args):
+            for ax in axes:
+                if cmd in ("stop", "estop"):
+                    self._stop(ax, now)
+                elif cmd == "home":
+                    self._start(ax, min(max(0, ax.lo_steps), ax.hi_steps), now, fault, homing=True)
+            return "OK", "0"
+        if cmd == "get" and len(args) == 1:
+            values = [self._setting(ax, args[0], now) for ax in axes]
+            if any(v is None for v in values):
+                return "RJ", "BADCOMMAND"
+            return "OK", " ".join(str(v) for v in values)
+        if cmd == "move" and args and args[0] in ("abs", "rel"):
+            if len(args) != 2 or not _is_int(args[1]):
+                return "RJ", "BADDATA"
+            n = int(args[1])
+            targets = [n if args[0] == "abs" else ax.steps(now) + n for ax in axes]
+            if any(not ax.lo_steps <= t <= ax.hi_steps for ax, t in zip(axes, targets, strict=True)):
+                return "RJ", "BADDATA"
+            for ax, t in zip(axes, targets, strict=True):
+                self._start(ax, t, now, fault)
+            return "OK", "0"
+        if cmd == "warnings" and args in ([], ["clear"]):
+            flags = [f for f in FLAG_PRIORITY if any(f in ax.flags for ax in axes)]
+            if args:
+                for ax in axes:
+                    ax.flags &= {"WR", "WH"}
+            return "OK", " ".join([f"{len(flags):02d}", *flags])
+        return "RJ", "BADCOMMAND"
+
+    def _setting(self, ax: _Axis, name: str, now: float) -> int | None:
+        if name == "pos":
+            return ax.steps(now)
+        if name == "resolution":
+            return RESOLUTION
+        if name == "limit.min":
+            return ax.lo_steps
+        if name == "limit.max":
+            return ax.hi_steps
+        if name == "limit.cycle.dist":
+            return ax.cycle
+        return None
+
+    def _start(self, ax: _Axis, target: int, now: float, fault: str, homing: bool = False) -> None:
+        start = ax.steps(now)
+        ax.motion = None
+        ax.flags -= {"NI", "FS"}
+        flag = None
+        if fault:
+            target = start + int((target - start) / 2)
+            flag = "NI" if fault == "interrupt" else "FS"
+        speed = self.speed_steps_per_s
+        duration = abs(target - start) / speed if speed else 0.0
+        ax.motion = _Motion(start, target, now, now + duration, flag, homing)
+
+    def _stop(self, ax: _Axis, now: float) -> None:
+        if ax.motion is None:
+            return
+        ax.put(ax.motion.at(now))
+        ax.motion = None
+        ax.flags.add("NI")
+
+    def tick(self, now: float) -> None:
+        """Finish the moves whose time has come: move the backend, set the end flag."""
+        for axes in self.devices.values():
+            for ax in axes.values():
+                motion = ax.motion
+                if motion is None or now < motion.t1:
+                    continue
+                ax.put(motion.target)
+                ax.motion = None
+                if motion.flag:
+                    ax.flags.add(motion.flag)
+                elif motion.homing:
+                    ax.flags -= {"WR", "WH"}
+
+
+def _is_int(text: str) -> bool:
+    digits = text[1:] if text[:1] in "+-" else text
+    return digits.isdigit()
+
+
+def bench_emulator(
+    platform: Platform,
+    focus_by_address: dict[int, FocusStage],
+    *,
+    faults: list[Fault] | None = None,
+    homed: bool = True,
+    speed_steps_per_s: float | None = None,
+    um_per_step: float = DEFAULT_UM_PER_STEP,
+    deg_per_step: float = DEFAULT_DEG_PER_STEP,
+    checksums: bool = False,
+) -> ZaberEmulator:
+    """The standard chain: device 1 is the platform (axis 1 theta_x, axis 2 theta_y), each
+    entry of ``focus_by_address`` (usually ``{2: focus_L, 3: focus_R}``) a one-axis focus
+    stage; offsets are 0, so device position 0 is backend position 0. Returned not yet
+    started: call ``start()`` (``path`` is then the port) or use it in a ``with`` block."""
+    emu = ZaberEmulator(faults, homed=homed, speed_steps_per_s=speed_steps_per_s, checksums=checksums)
+    emu.add_platform(1, platform, deg_per_step)
+    for address, stage in sorted(focus_by_address.items()):
+        emu.add_focus_stage(address, stage, um_per_step)
+    return emu
