@@ -115,6 +115,12 @@ def pipeline() -> dict[str, object]:
     return figures
 
 
+def serial() -> dict[str, float]:
+    from bench_serial import bench_emulated_run, bench_position_reads
+
+    return {**bench_position_reads(), **bench_emulated_run()}
+
+
 TARGETS = {
     "pose_error_mean_deg": ("<=", 0.05),
     "pose_error_max_deg": ("<=", 0.1),
@@ -132,12 +138,13 @@ TARGETS = {
     "engine_ratio_vs_plain": ("<=", 1.05),
     "cli_help_s": ("<=", 0.15),
     "render_ms_per_frame": ("<=", 30.0),
+    "emulated_align_true_deg": ("<=", 0.05),
 }
 
 
 def main() -> int:
     figures: dict[str, object] = {}
-    for part in (engine_overhead, cli_help, render, pipeline):
+    for part in (engine_overhead, cli_help, render, pipeline, serial):
         print(f"bench: {part.__name__} ...", file=sys.stderr, flush=True)
         figures.update(part())
     versions = {}

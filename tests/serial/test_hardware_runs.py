@@ -243,3 +243,67 @@ def test_emulate_refuses_bad_arguments(args: list[str], message: str) -> None:
     out = run_cli("emulate", *args, timeout=30)
     assert out.returncode == 2
     assert out.stderr.startswith(message), out.stderr
+
+
+TURN = ROOT / "tests" / "fixtures" / "hardware" / "turn.yaml"
+
+ZABER_FAULTS = [
+    # (emulate arguments, the error's text after "device 'platform': ")
+    (
+        ["--fault", "zaber:silent@move"],
+        r"/1 1 move abs 10667: no reply within 0.5 s; is the device on, at 115200 baud",
+    ),
+    (
+        ["--fault", "zaber:error@move"],
+        r"/1 1 move abs 10667: rejected with BADDATA: .* \(got b'@01 1 \d+ RJ IDLE -- BADDATA\\r\\n'\)",
+    ),
+    (
+        ["--fault", "zaber:stall@move"],
+        r"/1 1 move abs 10667: fault flag FS \(stalled and stopped\) after the move \(got b'@01 1 \d+ OK IDLE FS 0",
+    ),
+    (["--fault", "zaber:interrupt@move"], r"/1 1 move abs 10667: movement interrupted \(flag NI\)"),
+    (
+        ["--fault", "zaber:hangup@move"],
+        r"/1 1 move abs 10667: the port closed \(.*\); is the device still connected\?",
+    ),
+    (
+        ["--fault", "zaber:garbled@get"],
+        r"/1 1 get limit.cycle.dist: garbled reply: not Zaber ASCII .* \(got b'\\xa5",
+    ),
+    (
+        ["--fault", "zaber:short@get"],
+        r"/1 1 get limit.cycle.dist: incomplete reply: the line did not end within 0.5 s \(got b'@01 1 \d+ OK ID'\)",
+    ),
+    (["--fault", "zaber:late@poll"], r"/1 1: malformed reply: not ASCII .* \(got b'\\xff@01 1"),
+    (
+        ["--not-homed"],
+        r"/1 1 warnings: flag WR: the axis has no reference position \(it is not homed\): home it, or set home: true",
+    ),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), ZABER_FAULTS, ids=[" ".join(a) for a, _ in ZABER_FAULTS])
+def test_a_zaber_fault_fails_the_run_with_devices_stopped_and_the_record_whole(
+    emulate, tmp_path: Path, args: list[str], message: str
+) -> None:
+    emu = emulate("zaber", *args)
+    out = run_cli(
+        "run", str(TURN), "--set", f"vars.port={emu.ports['zaber']}", "--logs", str(tmp_path), "--json"
+    )
+    assert out.returncode == 1, out.stderr
+    result = out.json()
+    assert re.search(
+        r"^(step 'turn' \(rotate\): )?device 'platform': " + message, result["error"]["message"]
+    ), result["error"]
+    assert "Traceback" not in out.stderr
+    assert_record_whole(Path(result["run_dir"]), "failed", {"platform"})
+
+
+def test_one_emulate_command_serves_both_protocols_on_one_bench(emulate, tmp_path: Path) -> None:
+    emu = emulate("mp285", "zaber", "--time-scale", "0")
+    assert set(emu.ports) == {"mp285", "zaber"} and emu.ports["mp285"] != emu.ports["zaber"]
+    out = run_cli(
+        "run", str(TURN), "--set", f"vars.port={emu.ports['zaber']}", "--logs", str(tmp_path), "--json"
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.json()["steps"]["turn"]["angles_deg"] == pytest.approx([2.5, -1.5], abs=360 / 1536000)
