@@ -242,6 +242,18 @@ class MP285:
         """Close the port."""
         self._link.close()
 
+    def reset(self, settle_s: float = 0.5) -> None:
+        """Reset the controller (``r``; no reply, or CR on the MP-285A), drain what it sends
+        for ``settle_s``, then set it up again as :meth:`open` does."""
+        with self._link.lock:
+            self._link.discard_input("r (reset)")
+            self._link.write(b"r" + CR, "r (reset)")
+            drained = self._link.read_for(settle_s, "r (reset)")
+        if drained not in (b"", CR):
+            log.info("%s: after the reset the controller sent %r", self._name, drained)
+        self._link.close()
+        self.open()
+
     # ------------------------------------------------------------------ Manipulator
     def position_um(self) -> Vec3:
         """The position read from the controller (um)."""

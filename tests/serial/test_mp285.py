@@ -364,3 +364,14 @@ def test_an_unknown_command_gets_error_4(bench: Bench) -> None:
         assert link.read_until(b"\r", "interrupt") == b"\r"
     finally:
         link.close()
+
+
+def test_reset_restores_the_controller_after_a_garbled_exchange(bench: Bench) -> None:
+    emu = bench.emulator()
+    dev = bench.driver(emu)
+    emu.faults.append(Fault("garbled", "c"))
+    with pytest.raises(TransportError, match="reset the controller"):
+        dev.position_um()
+    dev.reset(settle_s=0.05)
+    assert b"r\r" in b"".join(emu.received)
+    assert dev.position_um() == pytest.approx(bench.sim.position_um(), abs=0.021)
