@@ -16,6 +16,7 @@ import select
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 
 __all__ = ["FAULT_KINDS", "Fault", "PtyEmulator", "parse_fault"]
@@ -152,9 +153,12 @@ class PtyEmulator:
         except OSError:  # the pty went away under us
             pass
 
-    def take_fault(self, command: str) -> Fault | None:
-        """The first pending fault for ``command``, counted down (None if there is none)."""
+    def take_fault(self, command: str, applies: Callable[[Fault], bool] | None = None) -> Fault | None:
+        """The first pending fault for ``command`` (and for which ``applies`` holds, if given),
+        counted down; None if there is none."""
         for fault in self.faults:
+            if applies is not None and not applies(fault):
+                continue
             if fault.on is None or fault.on == command:
                 fault.times -= 1
                 if fault.times <= 0:

@@ -294,16 +294,7 @@ class ZaberEmulator(PtyEmulator):
 
     def _take(self, name: str) -> Fault | None:
         motion = name in ("move", "home")
-        for fault in self.faults:
-            if fault.kind in MOTION_FAULTS and not motion:
-                continue
-            if fault.on is None or fault.on == name:
-                fault.times -= 1
-                if fault.times <= 0:
-                    self.faults.remove(fault)
-                log.info("%s: injecting fault %r on %r", self.name, fault.kind, name)
-                return fault
-        return None
+        return self.take_fault(name, lambda fault: motion or fault.kind not in MOTION_FAULTS)
 
     def _line(self, address: int, axis: int, mid: int | None, status: str, now: float, data: str) -> bytes:
         axes = self._axes(address, axis) or []
