@@ -82,6 +82,9 @@ def _parser() -> argparse.ArgumentParser:
         help="how images are stored in run.rrd (default lossless)",
     )
     r.add_argument("--no-rrd", action="store_true", help="do not write run.rrd (events and summary only)")
+    r.add_argument(
+        "--no-frames", action="store_true", help="do not keep the grabbed frames in frames/ (PNG, lossless)"
+    )
 
     v = sub.add_parser("validate", help="check recipes without opening any device")
     v.add_argument("recipes", type=Path, nargs="+", help="recipe files")
@@ -105,6 +108,52 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
     rp.add_argument("--web-port", type=int, default=None, help="web viewer port (default: a free one)")
     rp.add_argument("--data-port", type=int, default=None, help="port serving the .rrd (default: a free one)")
+    rp.add_argument(
+        "--reexecute",
+        action="store_true",
+        help="run the recipe again on the run's recorded frames and compare the outputs with the old ones",
+    )
+    rp.add_argument(
+        "--recipe", type=Path, default=None, help="with --reexecute: this recipe instead of the run's own"
+    )
+    rp.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        dest="sets",
+        help="with --reexecute: override a recipe field (repeatable)",
+    )
+    rp.add_argument(
+        "--logs", type=Path, default=None, metavar="DIR", help="with --reexecute: where the new run goes"
+    )
+    rp.add_argument("--json", action="store_true", help="with --reexecute: print the comparison as JSON")
+    rs = sub.add_parser("runs", help="list the run records (newest first)")
+    rs.add_argument(
+        "--logs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="where run records are (default: $MICROALIGN_LOGS or ./logs)",
+    )
+    rs.add_argument(
+        "--recipe", default=None, metavar="TEXT", help="only runs of recipes whose name contains TEXT"
+    )
+    rs.add_argument(
+        "--status", default=None, help="only runs that ended so (succeeded, failed, aborted, ...)"
+    )
+    rs.add_argument("-n", type=int, default=None, metavar="N", help="only the newest N")
+    rs.add_argument("--json", action="store_true", help="print a JSON list")
+    sh = sub.add_parser("show", help="print one run's summary")
+    sh.add_argument("run", help="a run folder, or a run id (or a prefix of one) under --logs")
+    sh.add_argument(
+        "--logs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="where run records are (default: $MICROALIGN_LOGS or ./logs)",
+    )
+    sh.add_argument("--json", action="store_true", help="print the summary as JSON")
     em = sub.add_parser(
         "emulate",
         help="serve device protocols on pseudo-terminals (MP-285, Zaber) and print the ports",
@@ -215,7 +264,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not args.json:
         console = Console()
         plugins.pm.register(console, name="microalign.console")
-    recording = RecordingOptions(not args.no_rrd, args.viewer, args.connect, args.image_codec)
+    recording = RecordingOptions(
+        not args.no_rrd, args.viewer, args.connect, args.image_codec, not args.no_frames
+    )
     runner = Runner(
         compiled,
         Observers(plugins.pm),
@@ -257,6 +308,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from microalign.engine.errors import MicroalignError
     from microalign.engine.viewer import open_viewer, serve_web
 
+    if args.reexecute:
+        return _reexecute(args)
     rrd = args.run_dir / "run.rrd" if args.run_dir.is_dir() else args.run_dir
     if not rrd.is_file():
         raise MicroalignError(f"{args.run_dir}: no recording (run.rrd) found")
@@ -276,6 +329,63 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 time.sleep(3600)
         except KeyboardInterrupt:
             pass
+    return EXIT_OK
+
+
+def _reexecute(args: argparse.Namespace) -> int:
+    from microalign.engine.console import Console
+    from microalign.engine.errors import MicroalignError
+    from microalign.engine.reexecute import reexecute
+
+    if not (args.run_dir / "summary.json").is_file() and not (args.run_dir / "events.jsonl").is_file():
+        raise MicroalignError(f"{args.run_dir}: not a run folder (no summary.json, no events.jsonl)")
+    plugins = _plugins(args.plugin)
+    if not args.json:
+        plugins.pm.register(Console(), name="microalign.console")
+    outcome = reexecute(args.run_dir, plugins, recipe=args.recipe, sets=args.sets, logs_dir=args.logs)
+    if args.json:
+        print(json.dumps(outcome.as_json(), default=str))
+    else:
+        print(f"re-executed {args.run_dir} on its frames: {outcome.status}; new record: {outcome.run_dir}")
+        print(
+            f"  {outcome.frames} frames served; largest distance to a recorded state: "
+            f"{outcome.max_distance:.6g} (um or deg)"
+        )
+        if outcome.error:
+            print(f"  error: {outcome.error}")
+        if outcome.differences:
+            print(f"  {len(outcome.differences)} of {outcome.compared} values differ:")
+            for path, old, new in outcome.differences:
+                print(f"    {path}: {old!r} -> {new!r}")
+        elif outcome.status == "succeeded":
+            print(f"  outputs identical ({outcome.compared} values compared)")
+    return EXIT_OK if outcome.status == "succeeded" else EXIT_FAILED
+
+
+def _logs(args: argparse.Namespace) -> Path:
+    return Path(args.logs or os.environ.get("MICROALIGN_LOGS", "logs"))
+
+
+def cmd_runs(args: argparse.Namespace) -> int:
+    import shutil
+
+    from microalign.engine.runs import find_runs, format_runs, runs_json, select_runs
+
+    logs = _logs(args)
+    entries = select_runs(find_runs(logs), recipe=args.recipe, status=args.status, limit=args.n)
+    if args.json:
+        print(json.dumps(runs_json(entries), indent=2))
+    else:
+        width = shutil.get_terminal_size().columns if sys.stdout.isatty() else None
+        print(format_runs(entries, width=width, logs_dir=logs, recipe=args.recipe, status=args.status))
+    return EXIT_OK
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from microalign.engine.runs import resolve_run, show_json, show_run
+
+    run_dir = resolve_run(args.run, _logs(args))
+    print(json.dumps(show_json(run_dir), indent=2) if args.json else show_run(run_dir))
     return EXIT_OK
 
 
@@ -402,6 +512,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {
+    "runs": cmd_runs,
+    "show": cmd_show,
     "emulate": cmd_emulate,
     "run": cmd_run,
     "validate": cmd_validate,

@@ -5,11 +5,11 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 from microalign.engine.clock import Clock
 from microalign.engine.errors import MicroalignError, RunAborted, StepTimeout
-from microalign.engine.protocols import GroundTruth
+from microalign.engine.protocols import Camera, Frame, GroundTruth
 from microalign.engine.run import StepInfo
 from microalign.engine.values import (
     CameraFrame,
@@ -148,6 +148,7 @@ class StepContext:
         deadline: float | None = None,
         cancelled: Callable[[], bool] = lambda: False,
         run_dir: Path | None = None,
+        on_grab: Callable[[str, Frame], None] | None = None,
     ) -> None:
         self.step = step
         self.run_dir = run_dir
@@ -159,6 +160,7 @@ class StepContext:
         self._devices = devices
         self._deadline = deadline
         self._cancelled = cancelled
+        self._on_grab = on_grab
 
     def device(self, name: str, kind: type[T]) -> T:
         """The device ``name``, checked to provide ``kind`` (a Protocol of engine.protocols)."""
@@ -169,7 +171,10 @@ class StepContext:
                 f"{who}: device {name!r} holds the simulation's ground truth and is not available "
                 "to steps; use the cameras and stages it drives"
             )
-        return _lookup(self._devices, name, kind, who)
+        found = _lookup(self._devices, name, kind, who)
+        if self._on_grab is not None and kind is Camera and isinstance(found, Camera):
+            return cast(T, _RecordedCamera(name, found, self._on_grab))
+        return found
 
     def check_cancelled(self) -> None:
         """Raise :class:`RunAborted` or :class:`StepTimeout` if the step must stop now."""
@@ -177,6 +182,41 @@ class StepContext:
             raise RunAborted(f"step {self.step.id!r}: run aborted")
         if self._deadline is not None and self.clock.monotonic() > self._deadline:
             raise StepTimeout(f"step {self.step.id!r}: timeout passed")
+
+
+class _RecordedCamera:
+    """A camera as a step sees it: every frame it grabs is also handed to the run (kept in the
+    record with the devices' state). Everything else goes to the camera itself."""
+
+    def __init__(self, name: str, camera: Camera, on_grab: Callable[[str, Frame], None]) -> None:
+        self._name = name
+        self._camera = camera
+        self._on_grab = on_grab
+
+    def grab(self) -> Frame:
+        """Grab from the camera, and hand the frame to the run."""
+        frame = self._camera.grab()
+        self._on_grab(self._name, frame)
+        return frame
+
+    def image_size_px(self) -> tuple[int, int]:
+        """The camera's frame size."""
+        return self._camera.image_size_px()
+
+    def open(self) -> None:
+        """The engine opens devices; a step does not."""
+        self._camera.open()
+
+    def stop(self) -> None:
+        """Stop the camera."""
+        self._camera.stop()
+
+    def close(self) -> None:
+        """The engine closes devices; a step does not."""
+        self._camera.close()
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(self._camera, attr)
 
 
 class DeviceContext:

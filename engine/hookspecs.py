@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from microalign.engine.context import EmulatorOptions
     from microalign.engine.registry import DeviceType, StepType
     from microalign.engine.run import RunInfo, StepInfo, StepResult
-    from microalign.engine.values import LoggedValue
+    from microalign.engine.values import GrabbedFrame, LoggedValue
 
 hookspec = pluggy.HookspecMarker("microalign")
 hookimpl = pluggy.HookimplMarker("microalign")
@@ -50,6 +50,13 @@ def microalign_register_emulators(
     returns an object with ``path`` (the port) and ``close()``."""
 
 
+@hookspec(firstresult=True)
+def microalign_replay_devices(frames_dir: Path) -> dict[str, dict[str, Any]] | None:
+    """The devices that replay a run's recorded frames (``replay --reexecute``): recipe device
+    specs (``{name: {"use": TYPE, "with": {...}}}``) standing in for the run's devices, read from
+    the run's ``frames/`` folder."""
+
+
 @hookspec
 def microalign_check_calibration(path: Path) -> None:
     """Check a recipe's calibration file before any device opens (``validate`` and ``run``);
@@ -70,6 +77,12 @@ def microalign_step_started(run: RunInfo, step: StepInfo) -> None:
 @hookspec
 def microalign_value_logged(run: RunInfo, step: StepInfo, value: LoggedValue) -> None:
     """A step logged an intermediate value (image, points, circle, vector, scalar, text, ...)."""
+
+
+@hookspec
+def microalign_frame_grabbed(run: RunInfo, step: StepInfo, frame: GrabbedFrame) -> None:
+    """A step grabbed a frame from a camera (through ``ctx.device(name, Camera)``); ``frame``
+    carries the image and the state of every moving device when it was taken."""
 
 
 @hookspec

@@ -13,7 +13,7 @@ from typing import Any
 import pluggy
 
 from microalign.engine.run import RunInfo, StepInfo, StepResult
-from microalign.engine.values import LoggedValue
+from microalign.engine.values import GrabbedFrame, LoggedValue
 
 __all__ = ["Observers"]
 
@@ -21,6 +21,7 @@ _HOOKS = (
     "microalign_run_started",
     "microalign_step_started",
     "microalign_value_logged",
+    "microalign_frame_grabbed",
     "microalign_step_finished",
     "microalign_run_finished",
 )
@@ -62,6 +63,14 @@ class Observers:
 
     def value_logged(self, run: RunInfo, step: StepInfo, value: LoggedValue) -> None:
         self._call("microalign_value_logged", {"run": run, "step": step, "value": value})
+
+    def frame_grabbed(self, run: RunInfo, step: StepInfo, frame: GrabbedFrame) -> None:
+        self._call("microalign_frame_grabbed", {"run": run, "step": step, "frame": frame})
+
+    @property
+    def wants_frames(self) -> bool:
+        """Whether any observer keeps grabbed frames."""
+        return bool(self._impls["microalign_frame_grabbed"])
 
     def step_finished(self, run: RunInfo, step: StepInfo, result: StepResult) -> None:
         self._call("microalign_step_finished", {"run": run, "step": step, "result": result})

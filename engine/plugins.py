@@ -36,11 +36,13 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "microalign.plugins.steps.budget",
     "microalign.plugins.calibration",
     "microalign.plugins.recorder",
+    "microalign.plugins.frames",
     "microalign.devices.sim.plugins",
     "microalign.devices.serial.mp285",
     "microalign.devices.serial.zaber",
     "microalign.devices.serial.emulate",
     "microalign.devices.opencv_camera",
+    "microalign.devices.files",
 )
 AUTOLOAD_OFF_ENV = "MICROALIGN_DISABLE_PLUGIN_AUTOLOAD"
 EXTRA_PLUGINS_ENV = "MICROALIGN_PLUGINS"

@@ -25,6 +25,8 @@ class RecordingOptions:
     """Also stream to a running viewer at this gRPC URL."""
     image_codec: Literal["lossless", "jpeg"] = "lossless"
     """Images lossless (default) or JPEG-compressed to save space."""
+    frames: bool = True
+    """Keep every grabbed frame, lossless, with the devices' state, in ``frames/``."""
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,12 @@ class RunInfo:
     """Names of the recipe's camera devices (for the recorder's layout)."""
     emulated: bool = False
     """A dry run whose serial devices use their real drivers on emulators (``--emulate``)."""
+    devices: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """The devices steps can use, once open: name -> ``kind`` (camera, focus_stage, platform,
+    manipulator), ``type``, and for moving ones ``limits`` and ``initial`` (the position read
+    back at the start), for a platform ``stacking``, for a camera ``size_px``."""
+    calibration: Path | None = None
+    """The recipe's calibration file, if it has one."""
 
 
 @dataclass(frozen=True)

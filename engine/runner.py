@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 import traceback
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +31,12 @@ from microalign.engine.errors import (
 )
 from microalign.engine.located_errors import report_validation, validate_strict
 from microalign.engine.observe import Observers
-from microalign.engine.protocols import Camera, GroundTruth
+from microalign.engine.protocols import Camera, FocusStage, Frame, GroundTruth, Manipulator, Platform
 from microalign.engine.record import RunRecord, jsonable, new_run_dir
 from microalign.engine.registry import device_refs
 from microalign.engine.run import RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
 from microalign.engine.signals import abort_on_sigterm, no_interrupts, step_alarm
-from microalign.engine.values import LoggedValue
+from microalign.engine.values import GrabbedFrame, LoggedValue
 
 __all__ = ["RunResult", "Runner"]
 
@@ -85,6 +85,8 @@ class Runner:
         self.step_status: dict[str, str] = {}
         self.devices: dict[str, object] = {}
         self.emulators: dict[str, Any] = {}
+        self.keep_frames = False
+        self.frames_seen = 0
         self.seq = 0
         self.aborted = False
         self.error: dict[str, Any] | None = None
@@ -122,6 +124,10 @@ class Runner:
             try:
                 self.open_devices(specs)
                 truth_initial = self.truth()
+                self.info = replace(
+                    self.info, devices=self.describe_devices(), calibration=self.c.calibration
+                )
+                self.keep_frames = self.recording.frames and self.obs.wants_frames
                 self.obs.run_started(self.info)
                 started = True
                 self.record.event("run_started")
@@ -206,6 +212,48 @@ class Runner:
             emulated_by=fake.kind.name,
             port=getattr(params, "port", None),
         )
+
+    def describe_devices(self) -> dict[str, dict[str, Any]]:
+        """What the run record says of each device a step can use (see ``RunInfo.devices``)."""
+        out: dict[str, dict[str, Any]] = {}
+        for name, dev in self.devices.items():
+            kind = _kind(dev)
+            if kind is None:
+                continue
+            entry: dict[str, Any] = {"kind": kind, "type": type(dev).__name__}
+            spec = self.c.devices["fake" if self.dry_run else "real"].get(name)
+            if spec is not None:
+                entry["type"] = spec.kind.name
+            try:
+                if isinstance(dev, Camera):
+                    entry["size_px"] = list(dev.image_size_px())
+                else:
+                    entry["limits"] = jsonable(_limits(dev))
+                    entry["initial"] = _position(dev)
+                    if isinstance(dev, Platform):
+                        entry["stacking"] = dev.stacking()
+            except MicroalignError as exc:
+                entry["error"] = str(exc)
+            out[name] = entry
+        return out
+
+    def device_state(self) -> dict[str, Any]:
+        """Every moving device's position, read back now (a device that fails to answer: null)."""
+        state: dict[str, Any] = {}
+        for name, dev in self.devices.items():
+            if isinstance(dev, (Manipulator, Platform, FocusStage)) and not isinstance(dev, GroundTruth):
+                try:
+                    state[name] = _position(dev)
+                except MicroalignError:
+                    state[name] = None
+        return state
+
+    def frame_grabbed(self, info: StepInfo, camera: str, frame: Frame) -> None:
+        grabbed = GrabbedFrame(
+            self.frames_seen, camera, frame.image, frame.timestamp_s, dict(frame.meta), self.device_state()
+        )
+        self.frames_seen += 1
+        self.obs.frame_grabbed(self.info, info, grabbed)
 
     def truth(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -296,6 +344,7 @@ class Runner:
             deadline,
             lambda: self.aborted,
             self.info.run_dir,
+            (lambda camera, frame: self.frame_grabbed(info, camera, frame)) if self.keep_frames else None,
         )
         self.record.event(
             "step_started", step=step.id, use=step.kind.name, seq=info.seq, iteration=list(iteration)
@@ -463,6 +512,40 @@ def _merge_truth(initial: dict[str, Any], final: dict[str, Any]) -> dict[str, An
     if len(merged) == 1:
         return dict(next(iter(merged.values())))
     return merged
+
+
+def _kind(dev: object) -> str | None:
+    """The capability a recorded device has (a manipulator before a focus stage: both have
+    ``position_um``, only a manipulator ``move_by``)."""
+    if isinstance(dev, GroundTruth):
+        return None
+    for protocol, kind in (
+        (Camera, "camera"),
+        (Manipulator, "manipulator"),
+        (Platform, "platform"),
+        (FocusStage, "focus_stage"),
+    ):
+        if isinstance(dev, protocol):
+            return kind
+    return None
+
+
+def _position(dev: object) -> Any:
+    if isinstance(dev, Manipulator):
+        return list(dev.position_um())
+    if isinstance(dev, Platform):
+        return list(dev.angles_deg())
+    if isinstance(dev, FocusStage):
+        return dev.position_um()
+    return None
+
+
+def _limits(dev: object) -> Any:
+    if isinstance(dev, Platform):
+        return dev.limits_deg()
+    if isinstance(dev, (Manipulator, FocusStage)):
+        return dev.limits_um()
+    return None
 
 
 def _device_order(specs: Mapping[str, CompiledDevice]) -> list[str]:

@@ -22,6 +22,7 @@ __all__ = [
     "CameraFrame",
     "Circle2D",
     "Ellipse2D",
+    "GrabbedFrame",
     "Image",
     "Line2D",
     "LoggedValue",
@@ -117,6 +118,23 @@ class Text:
 
     text: str
     level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+@dataclass(frozen=True, eq=False)
+class GrabbedFrame:
+    """A frame a step grabbed, with the state of every moving device when it was taken: what
+    the run record keeps of each frame (``frames/``), and what replay serves back."""
+
+    seq: int
+    """Position of this frame among the run's grabs (0, 1, 2, ...)."""
+    camera: str
+    """The camera device's name in the recipe."""
+    image: Any
+    timestamp_s: float
+    meta: Mapping[str, Any]
+    state: Mapping[str, Any]
+    """Device name -> position read back: um for a focus stage, [x, y, z] um for a manipulator,
+    [theta_x, theta_y] deg for a platform."""
 
 
 LoggedValue = Image | Points2D | Circle2D | Ellipse2D | Line2D | Vector3D | CameraFrame | Scalar | Text

@@ -1,0 +1,453 @@
+"""Frame sets: recipes run on images captured elsewhere, or on a run's own recorded frames.
+
+A frame set is a folder (docs/framesets.md): ``frames.jsonl``, one JSON object per frame
+(``camera``, ``file``, ``state``, optional ``seq``, ``t_s``, ``meta``), the image files it names
+(PNG, 8 or 16 bits; any format OpenCV reads losslessly), optional ``devices.json`` (the devices'
+kinds, limits and positions at the start) and optional ``calibration.yaml``. A run's
+``frames/`` folder is one.
+
+``files.frames`` loads the set; ``files.focus_stage``, ``files.platform`` and
+``files.manipulator`` hold the position a step commands, and ``files.camera`` serves the
+recorded frame of its camera whose state is nearest to the devices' positions now. The
+distance to that state, per device (um or deg), is in the frame's ``meta`` (``replay_distance``):
+zero when a recipe re-executes exactly as recorded::
+
+    devices:
+      frames: {use: files.frames, with: {path: captured/}}
+      cam_L: {use: files.camera, with: {camera: cam_L}}
+      focus_L: {use: files.focus_stage}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from microalign.engine.context import DeviceContext
+from microalign.engine.errors import DeviceError, DeviceFault, LimitError, MicroalignError
+from microalign.engine.hookspecs import hookimpl
+from microalign.engine.protocols import Frame, Stacking
+from microalign.engine.registry import DeviceRef, device
+
+__all__ = ["FrameEntry", "FrameSet", "read_frame_set", "replay_devices"]
+
+Range = tuple[float, float]
+_OPEN: Range = (-1e9, 1e9)
+
+
+class FrameSetError(MicroalignError):
+    """A frame set that cannot be read: the message names the file, the line and the field."""
+
+
+@dataclass(frozen=True)
+class FrameEntry:
+    """One line of ``frames.jsonl``."""
+
+    line: int
+    seq: int
+    camera: str
+    file: Path
+    state: Mapping[str, Any]
+    t_s: float
+    meta: Mapping[str, Any]
+
+
+def _number_or_vector(value: Any) -> bool:
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, int | float):
+        return math.isfinite(value)
+    return (
+        isinstance(value, list)
+        and bool(value)
+        and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    )
+
+
+def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
+    """The entries of ``folder/frames.jsonl`` and the ``devices`` of ``devices.json`` (empty if
+    absent); :class:`FrameSetError` names the file, line and field of the first problem."""
+    index = folder / "frames.jsonl"
+    if not index.is_file():
+        raise FrameSetError(f"{folder}: not a frame set (no frames.jsonl)")
+    entries: list[FrameEntry] = []
+    text = index.read_text(encoding="utf-8", errors="replace").splitlines()
+    for n, raw in enumerate(text, 1):
+        if not raw.strip():
+            continue
+        where = f"{index}:{n}"
+        try:
+            obj = json.loads(raw)
+        except json.JSONDecodeError as exc:
+            if n == len(text):  # a run killed while writing its last line: the set ends before it
+                break
+            raise FrameSetError(f"{where}: not JSON ({exc.msg} at column {exc.colno})") from None
+        if not isinstance(obj, dict):
+            raise FrameSetError(f"{where}: a line is a JSON object, not {type(obj).__name__}")
+        camera, name, state = obj.get("camera"), obj.get("file"), obj.get("state", {})
+        if not isinstance(camera, str) or not camera:
+            raise FrameSetError(f"{where}: 'camera' must be a camera's name, not {camera!r}")
+        if not isinstance(name, str) or not name or Path(name).is_absolute() or ".." in Path(name).parts:
+            raise FrameSetError(f"{where}: 'file' must be a file name inside the set, not {name!r}")
+        if not isinstance(state, dict) or not all(_number_or_vector(v) or v is None for v in state.values()):
+            raise FrameSetError(
+                f"{where}: 'state' maps device names to a number or a list of numbers, not {state!r}"
+            )
+        seq = obj.get("seq", len(entries))
+        t_s = obj.get("t_s", 0.0)
+        meta = obj.get("meta", {})
+        if not isinstance(seq, int) or isinstance(seq, bool):
+            raise FrameSetError(f"{where}: 'seq' must be a whole number, not {seq!r}")
+        if not isinstance(t_s, int | float) or isinstance(t_s, bool):
+            raise FrameSetError(f"{where}: 't_s' must be a number, not {t_s!r}")
+        if not isinstance(meta, dict):
+            raise FrameSetError(f"{where}: 'meta' must be an object, not {meta!r}")
+        clean = {k: v for k, v in state.items() if v is not None}
+        entries.append(FrameEntry(n, seq, camera, folder / name, clean, float(t_s), meta))
+    if not entries:
+        raise FrameSetError(f"{index}: no frames")
+    devices: dict[str, Any] = {}
+    header = folder / "devices.json"
+    if header.is_file():
+        try:
+            loaded = json.loads(header.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise FrameSetError(f"{header}:{exc.lineno}: not JSON ({exc.msg})") from None
+        found = loaded.get("devices", {}) if isinstance(loaded, dict) else None
+        if not isinstance(found, dict):
+            raise FrameSetError(f"{header}: 'devices' must be an object")
+        devices = found
+    return entries, devices
+
+
+def _distance(a: Any, b: Any) -> float:
+    if isinstance(a, list) or isinstance(b, list):
+        av, bv = (list(x) if isinstance(x, list) else [x] for x in (a, b))
+        if len(av) != len(bv):
+            return math.inf
+        return math.dist(av, bv)
+    return abs(float(a) - float(b))
+
+
+class FrameSetParams(BaseModel):
+    """Parameters of files.frames."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    path: str = Field(description="The frame set's folder (relative to the recipe's folder).")
+
+
+@device("files.frames", params=FrameSetParams, simulated=True)
+class FrameSet:
+    """A folder of recorded frames with the device state of each (a frame set)."""
+
+    def __init__(self, params: FrameSetParams, ctx: DeviceContext) -> None:
+        folder = Path(params.path).expanduser()
+        self.folder = folder if folder.is_absolute() else ctx.recipe_dir / folder
+        self._name = ctx.name
+        try:
+            self.entries, self.devices = read_frame_set(self.folder)
+        except FrameSetError as exc:
+            raise DeviceError(ctx.name, "open", None, str(exc)) from None
+        self.positions: dict[str, Any] = {}
+        """What the files.* moving devices hold now, by their name in the set's states."""
+        self._served: dict[str, int] = {}
+
+    def open(self) -> None:
+        """Nothing to acquire: the index was read when the device was made."""
+
+    def stop(self) -> None:
+        """Nothing moves."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def cameras(self) -> list[str]:
+        """The cameras that have frames in the set."""
+        return sorted({e.camera for e in self.entries})
+
+    def initial(self, name: str) -> Any:
+        """Where device ``name`` was at the start: ``devices.json``, else its first frame."""
+        described = self.devices.get(name, {})
+        if isinstance(described, dict) and _number_or_vector(described.get("initial")):
+            return described["initial"]
+        for entry in self.entries:
+            if name in entry.state:
+                return entry.state[name]
+        return None
+
+    def described(self, name: str, key: str) -> Any:
+        """A field of device ``name`` in ``devices.json`` (None if absent)."""
+        entry = self.devices.get(name)
+        return entry.get(key) if isinstance(entry, dict) else None
+
+    def nearest(self, camera: str) -> tuple[FrameEntry, dict[str, float]]:
+        """The frame of ``camera`` whose state is nearest to the positions held now (the sum of
+        the per-device distances, um and deg), and those distances. Among equally near frames
+        the next one after the last served is taken, so an exact re-execution gets the frames
+        in their recorded order."""
+        best: list[tuple[float, FrameEntry, dict[str, float]]] = []
+        for entry in self.entries:
+            if entry.camera != camera:
+                continue
+            parts = {
+                k: _distance(v, self.positions[k]) for k, v in entry.state.items() if k in self.positions
+            }
+            total = sum(parts.values())
+            if not best or total < best[0][0] - 1e-12:
+                best = [(total, entry, parts)]
+            elif abs(total - best[0][0]) <= 1e-12:
+                best.append((total, entry, parts))
+        if not best:
+            known = ", ".join(self.cameras())
+            raise DeviceFault(
+                self._name, f"frame of {camera!r}", None, f"the set has no frames of it (cameras: {known})"
+            )
+        last = self._served.get(camera, -1)
+        _, entry, parts = next((b for b in best if b[1].seq > last), best[0])
+        self._served[camera] = entry.seq
+        return entry, parts
+
+
+class _Member(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    frames: Annotated[str, DeviceRef(FrameSet)] = Field(
+        "replay_frames", description="The files.frames device holding the set."
+    )
+    name: str | None = Field(None, description="This device's name in the set's states (default: its own).")
+
+
+class _FromSet:
+    """Plumbing of the files.* devices: the set, this device's key in its states."""
+
+    def __init__(self, params: _Member, ctx: DeviceContext) -> None:
+        self.set: FrameSet = ctx.device(params.frames, FrameSet)
+        self._name = ctx.name
+        self.key = params.name or ctx.name
+
+    def open(self) -> None:
+        """Nothing to acquire."""
+
+    def stop(self) -> None:
+        """Nothing moves."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def _limits(self, n: int) -> Any:
+        limits = self.set.described(self.key, "limits")
+        return limits if limits is not None else ([_OPEN] * n if n > 1 else _OPEN)
+
+    def _check(self, command: str, values: list[float], limits: list[Range]) -> None:
+        for i, (v, (lo, hi)) in enumerate(zip(values, limits, strict=True)):
+            if not math.isfinite(v) or not lo <= v <= hi:
+                axis = f"axis {i}: " if len(values) > 1 else ""
+                raise LimitError(self._name, command, None, f"{axis}{v:g} is outside [{lo:g}, {hi:g}]")
+
+
+class FilesCameraParams(_Member):
+    """Parameters of files.camera."""
+
+    camera: str | None = Field(
+        None, description="The camera's name in the set (default: this device's name)."
+    )
+
+
+@device("files.camera", params=FilesCameraParams, simulated=True)
+class FilesCamera(_FromSet):
+    """A camera serving a frame set's frames: the one recorded nearest to the devices' positions."""
+
+    def __init__(self, params: FilesCameraParams, ctx: DeviceContext) -> None:
+        super().__init__(params, ctx)
+        self.camera = params.camera or ctx.name
+        if self.camera not in self.set.cameras():
+            known = ", ".join(self.set.cameras())
+            raise DeviceError(
+                ctx.name, "open", None, f"the frame set has no camera {self.camera!r} (cameras: {known})"
+            )
+        self._size: tuple[int, int] | None = None
+
+    def image_size_px(self) -> tuple[int, int]:
+        """``(width, height)`` of the set's frames of this camera."""
+        if self._size is None:
+            size = self.set.described(self.camera, "size_px")
+            if isinstance(size, list) and len(size) == 2:
+                self._size = (int(size[0]), int(size[1]))
+            else:
+                first = next(e for e in self.set.entries if e.camera == self.camera)
+                height, width = self._read(first).shape[:2]
+                self._size = (int(width), int(height))
+        return self._size
+
+    def grab(self) -> Frame:
+        """The recorded frame nearest to the current state, exactly as it was recorded."""
+        entry, distance = self.set.nearest(self.camera)
+        image = self._read(entry)
+        meta = dict(entry.meta)
+        meta.update(
+            frame_file=entry.file.name,
+            replay_of_seq=entry.seq,
+            replay_distance=distance,
+            replay_max_distance=max(distance.values(), default=0.0),
+        )
+        return Frame(image, entry.t_s, meta)
+
+    def _read(self, entry: FrameEntry) -> Any:
+        import cv2
+
+        image = cv2.imread(str(entry.file), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise DeviceFault(
+                self._name,
+                "grab",
+                None,
+                f"{entry.file} (frames.jsonl line {entry.line}) is missing or not an image",
+            )
+        if image.ndim == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        return image
+
+
+@device("files.focus_stage", params=_Member, simulated=True)
+class FilesFocusStage(_FromSet):
+    """A focus stage of a frame set: holds the commanded position, which picks the frames."""
+
+    def __init__(self, params: _Member, ctx: DeviceContext) -> None:
+        super().__init__(params, ctx)
+        start = self.set.initial(self.key)
+        self.set.positions[self.key] = float(start) if isinstance(start, int | float) else 0.0
+
+    def move_to(self, position_um: float) -> None:
+        """Hold ``position_um`` (checked against the recorded limits)."""
+        lo, hi = self.limits_um()
+        self._check(f"move_to({position_um!r})", [float(position_um)], [(lo, hi)])
+        self.set.positions[self.key] = float(position_um)
+
+    def position_um(self) -> float:
+        """The position held."""
+        return float(self.set.positions[self.key])
+
+    def limits_um(self) -> Range:
+        """The recorded limits (open if the set has none)."""
+        lo, hi = self._limits(1)
+        return float(lo), float(hi)
+
+
+@device("files.platform", params=_Member, simulated=True)
+class FilesPlatform(_FromSet):
+    """A platform of a frame set: holds the commanded angles, which pick the frames."""
+
+    def __init__(self, params: _Member, ctx: DeviceContext) -> None:
+        super().__init__(params, ctx)
+        start = self.set.initial(self.key)
+        self.set.positions[self.key] = (
+            list(start) if isinstance(start, list) and len(start) == 2 else [0.0, 0.0]
+        )
+
+    def rotate_to(self, angles_deg: tuple[float, float]) -> None:
+        """Hold ``angles_deg`` (checked against the recorded limits)."""
+        values = [float(a) for a in angles_deg]
+        self._check(f"rotate_to({tuple(values)!r})", values, list(self.limits_deg()))
+        self.set.positions[self.key] = values
+
+    def angles_deg(self) -> tuple[float, float]:
+        """The angles held."""
+        x, y = self.set.positions[self.key]
+        return float(x), float(y)
+
+    def limits_deg(self) -> tuple[Range, Range]:
+        """The recorded limits (open if the set has none)."""
+        (a, b), (c, d) = self._limits(2)
+        return (float(a), float(b)), (float(c), float(d))
+
+    def stacking(self) -> Stacking:
+        """The recorded stacking (Rx.Ry if the set does not say)."""
+        return "Ry.Rx" if self.set.described(self.key, "stacking") == "Ry.Rx" else "Rx.Ry"
+
+
+@device("files.manipulator", params=_Member, simulated=True)
+class FilesManipulator(_FromSet):
+    """A manipulator of a frame set: holds the commanded position, which picks the frames."""
+
+    def __init__(self, params: _Member, ctx: DeviceContext) -> None:
+        super().__init__(params, ctx)
+        start = self.set.initial(self.key)
+        self.set.positions[self.key] = (
+            list(start) if isinstance(start, list) and len(start) == 3 else [0.0] * 3
+        )
+
+    def move_to(self, position_um: tuple[float, float, float]) -> None:
+        """Hold ``position_um`` (checked against the recorded limits)."""
+        values = [float(v) for v in position_um]
+        self._check(f"move_to({tuple(values)!r})", values, list(self.limits_um()))
+        self.set.positions[self.key] = values
+
+    def move_by(self, delta_um: tuple[float, float, float]) -> None:
+        """Hold the position moved by ``delta_um``."""
+        x, y, z = self.position_um()
+        dx, dy, dz = (float(d) for d in delta_um)
+        self.move_to((x + dx, y + dy, z + dz))
+
+    def position_um(self) -> tuple[float, float, float]:
+        """The position held."""
+        x, y, z = self.set.positions[self.key]
+        return float(x), float(y), float(z)
+
+    def limits_um(self) -> tuple[Range, Range, Range]:
+        """The recorded limits (open if the set has none)."""
+        (a, b), (c, d), (e, f) = self._limits(3)
+        return (float(a), float(b)), (float(c), float(d)), (float(e), float(f))
+
+
+_TYPES = {
+    "camera": "files.camera",
+    "focus_stage": "files.focus_stage",
+    "platform": "files.platform",
+    "manipulator": "files.manipulator",
+}
+
+
+def replay_devices(frames_dir: Path) -> dict[str, dict[str, Any]]:
+    """The devices that replay a run's frames: each device of its ``devices.json`` as the
+    files.* device of its kind, plus the set itself (``replay_frames``)."""
+    _, devices = read_frame_set(frames_dir)
+    out: dict[str, dict[str, Any]] = {
+        "replay_frames": {"use": "files.frames", "with": {"path": str(frames_dir)}}
+    }
+    for name, described in devices.items():
+        kind = described.get("kind") if isinstance(described, dict) else None
+        if kind in _TYPES:
+            out[name] = {"use": _TYPES[kind]}
+    return out
+
+
+@hookimpl
+def microalign_replay_devices(frames_dir: Path) -> dict[str, dict[str, Any]] | None:
+    """Replay a run's frames with the files.* devices."""
+    try:
+        return replay_devices(frames_dir)
+    except FrameSetError as exc:
+        raise MicroalignError(str(exc)) from None
+
+
+@hookimpl
+def microalign_register_devices(register: Callable[[Any], None]) -> None:
+    """Register the files.* device types."""
+    for cls in (FrameSet, FilesCamera, FilesFocusStage, FilesPlatform, FilesManipulator):
+        register(cls)
+
+
+if TYPE_CHECKING:  # mypy proves the devices satisfy their Protocols structurally
+    from microalign.engine.protocols import Camera, FocusStage, Manipulator, Platform
+
+    _camera: type[Camera] = FilesCamera
+    _focus: type[FocusStage] = FilesFocusStage
+    _manipulator: type[Manipulator] = FilesManipulator
+    _platform: type[Platform] = FilesPlatform

@@ -1,0 +1,696 @@
+"""The run records under a logs folder: list them (``microalign runs``), show one (``microalign show``).
+
+Reads what :mod:`microalign.engine.record` writes; writes nothing. A folder that cannot be read
+cleanly (a run killed mid-way, a torn last line in ``events.jsonl``, a corrupt ``summary.json``)
+is listed with its ``problem``: one bad folder never hides the others nor raises.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from microalign.engine.errors import MicroalignError
+
+__all__ = [
+    "STATUSES",
+    "RunEntry",
+    "StepTally",
+    "find_runs",
+    "format_runs",
+    "read_entry",
+    "read_events",
+    "resolve_run",
+    "run_folder",
+    "runs_json",
+    "select_runs",
+    "show_json",
+    "show_run",
+    "step_tallies",
+]
+
+STATUSES = ("succeeded", "failed", "aborted", "incomplete", "unreadable")
+"""What a listed run's status can be: the runner's final ones, ``incomplete`` (events but no
+summary: killed, or still running) and ``unreadable`` (``summary.json`` is corrupt)."""
+
+_NAME = re.compile(r"(?P<stamp>\d{8}-\d{6})-(?P<slug>.+)-(?P<id>[0-9a-f]{6})")
+_TAIL_BYTES = 1 << 16
+_TIME = "%Y-%m-%d %H:%M:%S"
+_LOGS_HINT = "point at another with --logs DIR or $MICROALIGN_LOGS"
+_FAILED = ("failed", "timeout", "aborted")
+
+
+@dataclass(frozen=True)
+class RunEntry:
+    """One run folder as listed."""
+
+    run_dir: Path
+    run_id: str
+    started: datetime | None
+    """Local, timezone-aware; from ``summary.json``, else from the folder name."""
+    recipe: str
+    status: str
+    """One of :data:`STATUSES`."""
+    dry_run: bool
+    emulated: bool
+    duration_s: float | None
+    """For an ``incomplete`` run: the time up to its last recorded event."""
+    final_angle_deg: float | None
+    """``outputs.final_angle_deg`` when the recipe has that output and it has a value."""
+    error: str | None
+    """The first line of the run's error message."""
+    problem: str | None = None
+    """Why the folder could not be read cleanly."""
+
+
+@dataclass(frozen=True)
+class StepTally:
+    """How the executions of one step (or one ``repeat``) ended, from ``events.jsonl``."""
+
+    id: str
+    use: str | None
+    counts: Mapping[str, int] = field(default_factory=dict)
+    """Executions by status: ok, failed, skipped, timeout, aborted, unfinished (started, no end)."""
+    last: str = "unfinished"
+    error: str | None = None
+    """The last failed execution's error."""
+    loop: str | None = None
+    """For a ``repeat``: "2 iterations, converged", "skipped", "stopped in iteration 3"."""
+
+
+# ------------------------------------------------------------------ reading one folder
+def _is_run(path: Path) -> bool:
+    return (path / "events.jsonl").is_file() or (path / "summary.json").is_file()
+
+
+def _read_summary(run_dir: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """``(summary, problem)``; both None when there is no summary.json."""
+    path = run_dir / "summary.json"
+    if not path.exists():
+        return None, None
+    try:
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text)
+    except OSError as exc:
+        return None, f"summary.json cannot be read: {exc.strerror or exc}"
+    except UnicodeDecodeError:
+        return None, "summary.json is not UTF-8 text"
+    except json.JSONDecodeError as exc:
+        if not text.strip():
+            return None, "summary.json is empty"
+        return None, f"summary.json is not valid JSON: {exc}"
+    if not isinstance(data, dict) or not isinstance(data.get("status"), str):
+        return None, "summary.json holds no run status"
+    return data, None
+
+
+def _parse(line: bytes) -> dict[str, Any] | None:
+    try:
+        obj = json.loads(line)
+    except ValueError:  # JSONDecodeError and UnicodeDecodeError
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+_TORN = "events.jsonl ends in a torn line (the process died while writing it)"
+
+
+def _glance_events(run_dir: Path) -> tuple[dict[str, Any] | None, dict[str, Any] | None, str | None]:
+    """The first and last whole events and a problem, reading only the head and tail of the file
+    (a long run's events.jsonl is large; listing must stay fast)."""
+    try:
+        with open(run_dir / "events.jsonl", "rb") as f:
+            head = f.readline()
+            size = f.seek(0, 2)
+            f.seek(max(0, size - _TAIL_BYTES))
+            tail = f.read()
+    except FileNotFoundError:  # a summary alone: nothing to glance at, nothing wrong
+        return None, None, None
+    except OSError as exc:
+        return None, None, f"events.jsonl cannot be read: {exc.strerror or exc}"
+    first = _parse(head) if head.endswith(b"\n") else None
+    lines = tail.split(b"\n")
+    torn = lines.pop() != b""  # the piece after the last newline: empty unless torn
+    if size > _TAIL_BYTES:
+        lines = lines[1:]  # the first piece may start mid-line
+    last = next((e for e in map(_parse, reversed(lines)) if e is not None), None)
+    if first is None and size:
+        problem = (
+            _TORN if torn and not head.endswith(b"\n") else "events.jsonl: the first line is not an event"
+        )
+        return None, last, problem
+    return first, last, _TORN if torn else None
+
+
+def read_events(run_dir: Path) -> tuple[list[dict[str, Any]], list[str]]:
+    """Every event in ``events.jsonl`` but the (bulky) ``value`` ones, and the problems met."""
+    events: list[dict[str, Any]] = []
+    problems: list[str] = []
+    try:
+        data = (run_dir / "events.jsonl").read_bytes()
+    except FileNotFoundError:
+        return [], ["no events.jsonl"]
+    except OSError as exc:
+        return [], [f"events.jsonl cannot be read: {exc.strerror or exc}"]
+    lines = data.split(b"\n")
+    torn = lines.pop() != b""
+    bad = 0
+    for line in lines:
+        if b'"event":"value"' in line[:64]:  # the encoder writes t_s then event: skip unparsed
+            continue
+        obj = _parse(line)
+        if obj is None:
+            bad += 1
+        else:
+            events.append(obj)
+    if bad:
+        problems.append(f"events.jsonl: {bad} line(s) are not events")
+    if torn:
+        problems.append(_TORN)
+    return events, problems
+
+
+def _num(value: Any) -> float | None:
+    """A float from summary data: numbers, and the strings non-finite floats are stored as."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, str) and value in ("nan", "inf", "-inf"):
+        return float(value)
+    return None
+
+
+def _from_name(run_dir: Path) -> tuple[str, str, datetime | None]:
+    """``(run_id, recipe, started)`` from a folder named ``<YYYYmmdd-HHMMSS>-<recipe>-<id>``."""
+    m = _NAME.fullmatch(run_dir.name)
+    if m is None:
+        return run_dir.name, "?", None
+    try:
+        started = datetime.strptime(m["stamp"], "%Y%m%d-%H%M%S").astimezone()
+    except ValueError:
+        started = None
+    return m["id"], m["slug"], started
+
+
+def _first_line(text: Any) -> str | None:
+    if text is None:
+        return None
+    lines = str(text).strip().splitlines()
+    return lines[0] if lines else None
+
+
+def _error_message(error: Any) -> str | None:
+    return _first_line(error.get("message") if isinstance(error, dict) else error)
+
+
+def read_entry(run_dir: Path) -> RunEntry:
+    """One run folder as listed; never raises for what is inside the folder."""
+    run_id, recipe, started = _from_name(run_dir)
+    summary, problem = _read_summary(run_dir)
+    if summary is not None:
+        wall = _num(summary.get("started_wall"))
+        if wall is not None and math.isfinite(wall):
+            started = datetime.fromtimestamp(wall).astimezone()
+        outputs = summary.get("outputs")
+        angle = outputs.get("final_angle_deg") if isinstance(outputs, dict) else None
+        return RunEntry(
+            run_dir,
+            str(summary.get("run_id") or run_id),
+            started,
+            str(summary.get("recipe") or recipe),
+            summary["status"],
+            summary.get("dry_run") is True,
+            summary.get("emulated") is True,
+            _num(summary.get("duration_s")),
+            _num(angle),
+            _error_message(summary.get("error")),
+        )
+    first, last, events_problem = _glance_events(run_dir)
+    created = first if first is not None and first.get("event") == "run_created" else {}
+    duration = _num(last.get("t_s")) if last is not None else None
+    error = _error_message(last.get("error")) if last is not None else None
+    return RunEntry(
+        run_dir,
+        str(created.get("run_id") or run_id),
+        started,
+        str(created.get("recipe") or recipe),
+        "unreadable" if problem else "incomplete",
+        created.get("dry_run") is True,
+        created.get("emulated") is True,
+        duration,
+        None,
+        error,
+        "; ".join(p for p in (problem, events_problem) if p) or None,
+    )
+
+
+# ------------------------------------------------------------------ listing
+def _run_folders(logs_dir: Path) -> list[Path]:
+    if not logs_dir.exists():
+        raise MicroalignError(f"no run records at {logs_dir}: the folder does not exist ({_LOGS_HINT})")
+    if not logs_dir.is_dir():
+        raise MicroalignError(f"{logs_dir} is not a folder of run records ({_LOGS_HINT})")
+    try:
+        return [p for p in logs_dir.iterdir() if p.is_dir() and _is_run(p)]
+    except OSError as exc:
+        raise MicroalignError(f"cannot list {logs_dir}: {exc.strerror or exc}") from None
+
+
+def _mtime(path: Path) -> float:
+    try:
+        return path.stat().st_mtime
+    except OSError:
+        return 0.0
+
+
+def find_runs(logs_dir: Path) -> list[RunEntry]:
+    """Every run folder directly under ``logs_dir`` (one holding events.jsonl or summary.json),
+    newest first."""
+    entries = [read_entry(p) for p in _run_folders(logs_dir)]
+
+    def newest(e: RunEntry) -> tuple[float, str]:
+        return (e.started.timestamp() if e.started else _mtime(e.run_dir), e.run_dir.name)
+
+    return sorted(entries, key=newest, reverse=True)
+
+
+def select_runs(
+    entries: Sequence[RunEntry],
+    *,
+    recipe: str | None = None,
+    status: str | None = None,
+    limit: int | None = None,
+) -> list[RunEntry]:
+    """The entries whose recipe name contains ``recipe`` (any case) and whose status is
+    ``status`` (or starts with it: ``fail``), at most the first (newest) ``limit``."""
+    chosen = list(entries)
+    if recipe:
+        chosen = [e for e in chosen if recipe.lower() in e.recipe.lower()]
+    if status:
+        wanted = _status(status)
+        chosen = [e for e in chosen if e.status == wanted]
+    if limit is not None:
+        if limit < 0:
+            raise MicroalignError(f"-n {limit}: give a count of runs, 0 or more")
+        chosen = chosen[:limit]
+    return chosen
+
+
+def _status(text: str) -> str:
+    key = text.strip().lower()
+    matches = [s for s in STATUSES if s.startswith(key)] if key else []
+    if key in STATUSES:
+        return key
+    if len(matches) == 1:
+        return matches[0]
+    raise MicroalignError(f"--status {text!r}: not a run status; one of {', '.join(STATUSES)}")
+
+
+def _mode(dry_run: bool, emulated: bool) -> str:
+    return "emulated" if emulated else "dry run" if dry_run else ""
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "-"
+    if seconds < 60:
+        return f"{seconds:.2f} s"
+    minutes, secs = divmod(round(seconds), 60)
+    if minutes < 60:
+        return f"{minutes} min {secs:02d} s"
+    return f"{minutes // 60} h {minutes % 60:02d} min"
+
+
+def _angle(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4f} deg"
+
+
+def _when(started: datetime | None) -> str:
+    return started.strftime(_TIME) if started else "-"
+
+
+def format_runs(
+    entries: Sequence[RunEntry],
+    *,
+    width: int | None = None,
+    logs_dir: Path | None = None,
+    recipe: str | None = None,
+    status: str | None = None,
+) -> str:
+    """A table, one line per run, then the problems of folders that could not be read cleanly.
+
+    ``width`` (the terminal's) shortens lines: the run id instead of the folder name, then the
+    recipe cut. ``logs_dir``, ``recipe`` and ``status`` only word the message for no runs.
+    """
+    if not entries:
+        where = f" under {logs_dir}" if logs_dir is not None else ""
+        which = [f"recipe matching {recipe!r}"] if recipe else []
+        which += [f"status {_status(status)}"] if status else []
+        return f"no runs{where}" + (" with " + " and ".join(which) if which else "")
+    header = ("started", "recipe", "status", "duration", "final angle", "run")
+    rows = [
+        (
+            _when(e.started),
+            e.recipe,
+            e.status + (f" ({m})" if (m := _mode(e.dry_run, e.emulated)) else ""),
+            _duration(e.duration_s),
+            _angle(e.final_angle_deg),
+            e.run_dir.name,
+        )
+        for e in entries
+    ]
+    table = [header, *rows]
+    if width is not None and _line_width(table) > width:
+        table = [header] + [(*r[:5], e.run_id) for r, e in zip(rows, entries, strict=True)]
+        over = _line_width(table) - width
+        recipe_w = max(len(r[1]) for r in table)
+        if over > 0 and recipe_w > 8:
+            cut = max(8, recipe_w - over)
+            table = [(r[0], _cut(r[1], cut), *r[2:]) for r in table]
+    widths = [max(len(r[i]) for r in table) for i in range(len(header))]
+    right = {3, 4}  # numbers line up on their units
+    lines = [
+        "  ".join(
+            c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))
+        ).rstrip()
+        for r in table
+    ]
+    problems = [f"  {e.run_dir.name}: {e.problem}" for e in entries if e.problem]
+    return "\n".join(lines + (["", "problems:", *problems] if problems else []))
+
+
+def _line_width(table: Sequence[Sequence[str]]) -> int:
+    return sum(max(len(r[i]) for r in table) for i in range(len(table[0]))) + 2 * (len(table[0]) - 1)
+
+
+def _cut(text: str, n: int) -> str:
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
+def _json_float(value: float | None) -> float | str | None:
+    return value if value is None or math.isfinite(value) else str(value)
+
+
+def runs_json(entries: Sequence[RunEntry]) -> list[dict[str, Any]]:
+    """The entries as plain JSON data (``--json``); times in ISO 8601 with the UTC offset."""
+    return [
+        {
+            "run_dir": str(e.run_dir),
+            "run_id": e.run_id,
+            "started": e.started.isoformat(timespec="seconds") if e.started else None,
+            "recipe": e.recipe,
+            "status": e.status,
+            "dry_run": e.dry_run,
+            "emulated": e.emulated,
+            "duration_s": _json_float(e.duration_s),
+            "final_angle_deg": _json_float(e.final_angle_deg),
+            "error": e.error,
+            "problem": e.problem,
+        }
+        for e in entries
+    ]
+
+
+# ------------------------------------------------------------------ one run
+def run_folder(path: Path) -> Path:
+    """The run folder ``path`` names: the folder itself, or its summary.json or events.jsonl."""
+    if path.is_file() and path.name in ("summary.json", "events.jsonl") and _is_run(path.parent):
+        return path.parent
+    if path.is_dir() and _is_run(path):
+        return path
+    if path.is_dir():
+        raise MicroalignError(f"{path} is not a run folder: it holds neither events.jsonl nor summary.json")
+    if path.exists():
+        raise MicroalignError(f"{path} is not a run folder, nor the summary.json or events.jsonl of one")
+    raise MicroalignError(f"{path}: no such run folder")
+
+
+def resolve_run(arg: str, logs_dir: Path) -> Path:
+    """The run folder ``arg`` names: a path (see :func:`run_folder`), else a run id or folder
+    name under ``logs_dir``, or the start of exactly one."""
+    path = Path(arg)
+    if path.exists() or "/" in arg or not arg:
+        return run_folder(path)
+    if not logs_dir.is_dir():
+        raise MicroalignError(
+            f"no run {arg!r}: not a path, and there are no run records at {logs_dir} to look it up in "
+            f"({_LOGS_HINT})"
+        )
+    ids = {p: _from_name(p)[0] for p in _run_folders(logs_dir)}
+    exact = [p for p, i in ids.items() if arg in (i, p.name)]
+    found = exact or sorted(
+        (p for p, i in ids.items() if i.startswith(arg) or p.name.startswith(arg)), reverse=True
+    )
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise MicroalignError(
+            f"no run {arg!r} under {logs_dir}: not a path, nor the start of a run id or folder name there "
+            "(`microalign runs` lists them)"
+        )
+    names = ", ".join(p.name for p in found[:10]) + (
+        f" and {len(found) - 10} more" if len(found) > 10 else ""
+    )
+    raise MicroalignError(
+        f"run {arg!r} is ambiguous: {len(found)} runs under {logs_dir} match ({names}); give more of the id"
+    )
+
+
+def step_tallies(events: Sequence[Mapping[str, Any]]) -> list[StepTally]:
+    """Each step's (and each repeat's) executions, in the order they first ran."""
+    uses: dict[str, str | None] = {}
+    counts: dict[str, dict[str, int]] = {}
+    last: dict[str, str] = {}
+    errors: dict[str, str] = {}
+    loops: dict[str, str] = {}
+
+    def note(step: str, status: str) -> None:
+        tally = counts.setdefault(step, {})
+        tally[status] = tally.get(status, 0) + 1
+        last[step] = status
+
+    for e in events:
+        kind, step = e.get("event"), str(e.get("step") or e.get("id") or "")
+        if kind == "step_started":
+            uses[step] = str(e.get("use")) if e.get("use") else uses.get(step)
+            note(step, "unfinished")
+        elif kind == "step_finished":
+            status = str(e.get("status") or "?")
+            if counts.get(step, {}).get("unfinished"):
+                counts[step]["unfinished"] -= 1
+            note(step, status)
+            if status in _FAILED and e.get("error"):
+                errors[step] = str(e["error"])
+        elif kind == "step_skipped":
+            uses.setdefault(step, None)
+            note(step, "skipped")
+        elif kind == "iteration_started" and step:
+            uses.setdefault(step, "repeat")
+            loops[step] = f"stopped in iteration {e.get('iteration')}"
+        elif kind == "repeat_finished" and step:
+            uses.setdefault(step, "repeat")
+            n = e.get("iterations")
+            loops[step] = f"{n} iteration{'s' * (n != 1)}, " + (
+                "converged" if e.get("converged") else "not converged"
+            )
+        elif kind == "repeat_skipped" and step:
+            uses.setdefault(step, "repeat")
+            loops[step] = "skipped"
+    return [
+        StepTally(
+            step,
+            use,
+            {k: v for k, v in counts.get(step, {}).items() if v},
+            last.get(step, "repeat" if step in loops else "unfinished"),
+            errors.get(step),
+            loops.get(step),
+        )
+        for step, use in uses.items()
+    ]
+
+
+def _executions(tallies: Sequence[StepTally]) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for t in tallies:
+        for status, n in t.counts.items():
+            total[status] = total.get(status, 0) + n
+    return total
+
+
+def _files(run_dir: Path) -> dict[str, tuple[int, int | None]]:
+    """``name: (bytes, files)`` for what the folder holds; a sub-folder (``frames/``) is summed,
+    with its file count (None for a plain file)."""
+    out: dict[str, tuple[int, int | None]] = {}
+    try:
+        for p in sorted(run_dir.iterdir()):
+            if p.is_dir():
+                sizes = [f.stat().st_size for f in p.rglob("*") if f.is_file()]
+                out[p.name + "/"] = (sum(sizes), len(sizes))
+            elif p.is_file():
+                out[p.name] = (p.stat().st_size, None)
+    except OSError:  # a file vanished or is unreadable: list what could be read
+        pass
+    return out
+
+
+def _size(n: int) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n} B"
+
+
+@dataclass(frozen=True)
+class _Run:
+    entry: RunEntry
+    summary: dict[str, Any] | None
+    events: list[dict[str, Any]]
+    problems: list[str]
+    tallies: list[StepTally]
+
+
+def _load(run_dir: Path) -> _Run:
+    run_dir = run_folder(run_dir)
+    entry = read_entry(run_dir)
+    summary, summary_problem = _read_summary(run_dir)
+    events, problems = read_events(run_dir)
+    if summary_problem:
+        problems = [summary_problem, *problems]
+    return _Run(entry, summary, events, problems, step_tallies(events))
+
+
+def show_json(run_dir: Path) -> dict[str, Any]:
+    """One run as JSON data (``--json``): its summary (or what the events tell of a run without
+    one), each step's tally, execution counts, problems and the folder's files with sizes."""
+    run = _load(run_dir)
+    e = run.entry
+    created = next((x for x in run.events if x.get("event") == "run_created"), {})
+    base: dict[str, Any] = run.summary or {
+        "run_id": e.run_id,
+        "recipe": e.recipe,
+        "recipe_file": created.get("file"),
+        "run_dir": str(e.run_dir),
+        "status": e.status,
+        "dry_run": e.dry_run,
+        "emulated": e.emulated,
+        "duration_s": _json_float(e.duration_s),
+        "error": {"message": e.error} if e.error else None,
+    }
+    return {
+        **base,
+        "started": e.started.isoformat(timespec="seconds") if e.started else None,
+        "step_counts": [
+            {
+                "step": t.id,
+                "use": t.use,
+                "counts": dict(t.counts),
+                "last": t.last,
+                "error": t.error,
+                "loop": t.loop,
+            }
+            for t in run.tallies
+        ],
+        "executions": _executions(run.tallies),
+        "problems": run.problems,
+        "files": {name: size for name, (size, _) in _files(e.run_dir).items()},
+    }
+
+
+def _tally_text(t: StepTally) -> str:
+    if t.loop is not None and not t.counts:
+        return t.loop
+    parts = [f"{n} {status}" for status, n in t.counts.items()]
+    if sum(t.counts.values()) == 1:
+        return t.last
+    return ", ".join(parts) + (f" (last {t.last})" if len(parts) > 1 else "")
+
+
+def _indented(text: str, prefix: str) -> Iterator[str]:
+    for line in text.splitlines():
+        yield prefix + line
+
+
+def show_run(run_dir: Path) -> str:
+    """One run's summary for people: what ran, how it ended, its outputs, each step's
+    executions, warnings, device problems, the simulator's truth and the files."""
+    from microalign.engine.console import format_value  # pluggy behind it: only `show` pays
+
+    run = _load(run_dir)
+    e, s = run.entry, run.summary or {}
+    created = next((x for x in run.events if x.get("event") == "run_created"), {})
+    recipe_file = s.get("recipe_file") or created.get("file")
+    status = e.status
+    if status == "incomplete":
+        status += " (no summary.json: the run was killed, or is still running)"
+    duration = _duration(e.duration_s) + (
+        " up to the last event" if run.summary is None and e.duration_s else ""
+    )
+    head = [
+        ("run", e.run_id),
+        ("recipe", e.recipe + (f" ({recipe_file})" if recipe_file else "")),
+        ("folder", str(e.run_dir)),
+        ("status", status),
+        ("started", _when(e.started)),
+        ("duration", duration),
+        ("mode", "dry run, serial devices emulated" if e.emulated else "dry run" if e.dry_run else "real"),
+    ]
+    out = [f"{k:<9} {v}" for k, v in head]
+    if run.problems:
+        out += ["", "problems:", *(f"  {p}" for p in run.problems)]
+    outputs = s.get("outputs") or {}
+    if isinstance(outputs, dict) and outputs:
+        w = max(len(k) for k in outputs)
+        out += ["", "result:", *(f"  {k:<{w}}  {format_value(v)}" for k, v in outputs.items())]
+    error = s.get("error") if run.summary is not None else e.error
+    if error:
+        kind = error.get("kind") if isinstance(error, dict) else None
+        message = str(error.get("message") if isinstance(error, dict) else error)
+        out += ["", "error" + (f" ({kind}):" if kind else ":"), *_indented(message, "  ")]
+    if run.tallies:
+        total = _executions(run.tallies)
+        n = sum(total.values())
+        counts = ", ".join(f"{v} {k}" for k, v in total.items())
+        out += ["", f"steps: {n} execution{'s' * (n != 1)}" + (f" ({counts})" if counts else "")]
+        w_id = max(len(t.id) for t in run.tallies)
+        w_use = max(len(t.use or "-") for t in run.tallies)
+        for t in run.tallies:
+            out.append(f"  {t.id:<{w_id}}  {t.use or '-':<{w_use}}  {_tally_text(t)}")
+            if t.error:
+                out.extend(_indented(t.error, "      "))
+    warnings = [str(x.get("message")) for x in run.events if x.get("event") == "warning"]
+    if warnings:
+        out += ["", "warnings:", *(f"  {w}" for w in warnings)]
+    device_problems = s.get("device_problems")
+    if isinstance(device_problems, list) and device_problems:
+        out += ["", "device problems:", *(f"  {p}" for p in device_problems)]
+    out += _truth_lines(s.get("truth"), format_value)
+    files = _files(e.run_dir)
+    if files:
+        w = max(len(k) for k in files)
+        out += ["", "files:"]
+        for name, (size, count) in files.items():
+            many = "" if count is None else f"  ({count} file{'s' * (count != 1)})"
+            out.append(f"  {name:<{w}}  {_size(size):>9}{many}")
+    return "\n".join(out)
+
+
+def _truth_lines(truth: Any, fmt: Callable[[Any], str]) -> list[str]:
+    """The simulator's truth, briefly: its plain values; lists and tables stay in summary.json."""
+    if not isinstance(truth, dict) or not truth:
+        return []
+    plain = {k: v for k, v in truth.items() if isinstance(v, (int, float, str, bool)) and k != "simulated"}
+    rest = len(truth) - len(plain) - ("simulated" in truth)
+    lines = ["", "truth (simulated):" if truth.get("simulated") is True else "truth:"]
+    if plain:
+        w = max(len(k) for k in plain)
+        lines += [f"  {k:<{w}}  {fmt(v)}" for k, v in plain.items()]
+    if rest:
+        lines.append(f"  (and {rest} more in summary.json)")
+    return lines
