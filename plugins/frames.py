@@ -64,6 +64,14 @@ class _Writer:
         import cv2
         import numpy as np
 
+        # Huffman-only deflate at level 1: on camera frames (noise in every pixel) as small as
+        # zlib's default and about a quarter faster to write, which is what matters here
+        png = [
+            cv2.IMWRITE_PNG_COMPRESSION,
+            1,
+            cv2.IMWRITE_PNG_STRATEGY,
+            cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+        ]
         while (item := self.queue.get()) is not _DONE:
             step, frame = item
             if self.failed:
@@ -73,7 +81,7 @@ class _Writer:
                 image = np.ascontiguousarray(frame.image)
                 if image.dtype not in (np.uint8, np.uint16):
                     raise ValueError(f"a {image.dtype} frame cannot be kept as PNG")
-                ok = cv2.imwrite(str(self.folder / name), image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                ok = cv2.imwrite(str(self.folder / name), image, png)
                 if not ok:
                     raise OSError(f"OpenCV could not write {self.folder / name}")
                 line = {
