@@ -154,6 +154,16 @@ def _parser() -> argparse.ArgumentParser:
         help="where run records are (default: $MICROALIGN_LOGS or ./logs)",
     )
     sh.add_argument("--json", action="store_true", help="print the summary as JSON")
+    rpr = sub.add_parser(
+        "repair",
+        help="make a killed run's record whole and mark it killed",
+        description="After a run's process was killed: keep every whole event, rebuild summary.json from "
+        "them, repair run.rrd (the original kept as run.rrd.killed), end frames.jsonl at its last whole "
+        "line, and mark the run killed. Nothing is deleted.",
+    )
+    rpr.add_argument("run_dir", type=Path, help="the killed run's folder")
+    rpr.add_argument("--force", action="store_true", help="repair even a run whose summary.json exists")
+    rpr.add_argument("--json", action="store_true", help="print what was found and done as JSON")
     em = sub.add_parser(
         "emulate",
         help="serve device protocols on pseudo-terminals (MP-285, Zaber) and print the ports",
@@ -389,6 +399,22 @@ def cmd_show(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_repair(args: argparse.Namespace) -> int:
+    from microalign.engine.repair import repair_run
+
+    report = repair_run(args.run_dir, force=args.force)
+    if args.json:
+        print(json.dumps(report.as_json()))
+        return EXIT_OK
+    print(f"{args.run_dir}: marked killed")
+    running = f"; it was running step {report.running!r}" if report.running else ""
+    print(f"  {report.events} events kept, {report.steps_finished} step executions finished{running}")
+    print(f"  {report.frames} frames kept; recording: {report.recording}")
+    for action in report.actions:
+        print(f"  {action}")
+    return EXIT_OK
+
+
 def cmd_emulate(args: argparse.Namespace) -> int:
     from microalign.engine.context import EmulatorOptions
     from microalign.engine.errors import MicroalignError
@@ -513,6 +539,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 COMMANDS = {
     "runs": cmd_runs,
+    "repair": cmd_repair,
     "show": cmd_show,
     "emulate": cmd_emulate,
     "run": cmd_run,

@@ -115,6 +115,7 @@ class Runner:
             dry_run=self.dry_run,
             emulated=self.emulate,
             file=self.c.source.file,
+            started_wall=self.info.started_wall,
         )
         t0 = time.perf_counter()
         status: RunStatus = "failed"

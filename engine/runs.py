@@ -35,9 +35,10 @@ __all__ = [
     "step_tallies",
 ]
 
-STATUSES = ("succeeded", "failed", "aborted", "incomplete", "unreadable")
-"""What a listed run's status can be: the runner's final ones, ``incomplete`` (events but no
-summary: killed, or still running) and ``unreadable`` (``summary.json`` is corrupt)."""
+STATUSES = ("succeeded", "failed", "aborted", "killed", "incomplete", "unreadable")
+"""What a listed run's status can be: the runner's final ones, ``killed`` (marked so by
+``microalign repair``), ``incomplete`` (events but no summary: killed and not yet repaired, or
+still running) and ``unreadable`` (``summary.json`` is corrupt)."""
 
 _NAME = re.compile(r"(?P<stamp>\d{8}-\d{6})-(?P<slug>.+)-(?P<id>[0-9a-f]{6})")
 _TAIL_BYTES = 1 << 16

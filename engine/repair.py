@@ -1,0 +1,247 @@
+"""``microalign repair RUN_DIR``: what a killed run leaves, made whole, and the run marked killed.
+
+A run whose process was killed (SIGKILL, a power cut) has no ``summary.json``, no
+``run_finished`` event, perhaps a torn last line in ``events.jsonl`` and in
+``frames/frames.jsonl``, and a ``run.rrd`` without its footer. Everything it wrote before that
+is intact: events are flushed one by one, the recording after every step, a frame's line only
+once its PNG is on disk. Repair:
+
+- keeps every whole event; a torn last line is moved to ``events.torn`` (nothing is deleted);
+- rebuilds the summary from the events: each finished step's outputs (the last execution's, as
+  the runner keeps them), the repeats' iterations, the recipe's outputs where they can be
+  evaluated from those, the step that was running, status ``killed``;
+- repairs the recording with Rerun's own ``rerun rrd optimize`` (the footer added, the same
+  data), checks it with ``rerun rrd verify``, and keeps the original as ``run.rrd.killed``;
+- ends ``frames.jsonl`` at its last whole line (the torn part to ``frames.torn``);
+- appends a ``run_finished`` event (``status: killed``, ``repaired: true``) and writes
+  ``summary.json`` and ``repair.json`` (what was found and done).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from microalign.engine import expr
+from microalign.engine.errors import MicroalignError
+from microalign.engine.viewer import rerun_executable
+
+__all__ = ["Repair", "repair_run"]
+
+
+@dataclass
+class Repair:
+    """What repair found and did."""
+
+    run_dir: Path
+    events: int = 0
+    steps_finished: int = 0
+    running: str | None = None
+    frames: int = 0
+    actions: list[str] = field(default_factory=list)
+    recording: str = "absent"
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "run_dir": str(self.run_dir),
+            "events": self.events,
+            "steps_finished": self.steps_finished,
+            "running": self.running,
+            "frames": self.frames,
+            "recording": self.recording,
+            "actions": self.actions,
+        }
+
+
+def _split_torn(path: Path, torn: Path) -> tuple[list[str], bool]:
+    """The whole lines of a JSON-lines file; a torn last line is moved to ``torn``."""
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    whole, tail = lines[:-1], lines[-1]
+    good: list[str] = []
+    for i, raw in enumerate(whole):
+        try:
+            json.loads(raw)
+            good.append(raw.decode("utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            if i == len(whole) - 1 and not tail:  # the last line, torn and then ended by a newline
+                tail = raw
+            else:
+                raise MicroalignError(
+                    f"{path}:{i + 1}: not JSON: this is not a run's own file, not repairing"
+                ) from None
+    if not tail.strip():
+        return good, False
+    torn.write_bytes(tail)
+    path.write_bytes(("\n".join(good) + "\n").encode("utf-8") if good else b"")
+    return good, True
+
+
+def _outputs(run_dir: Path, steps: dict[str, Any]) -> dict[str, Any]:
+    """The recipe's outputs that can be evaluated from the finished steps' outputs (others: None)."""
+    import yaml
+
+    try:
+        recipe = yaml.safe_load((run_dir / "recipe.resolved.yaml").read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError):
+        return {}
+    declared = recipe.get("outputs") if isinstance(recipe, dict) else None
+    if not isinstance(declared, dict):
+        return {}
+    variables = recipe.get("vars") if isinstance(recipe.get("vars"), dict) else {}
+
+    def lookup(ref: expr.Ref) -> Any:
+        head, rest = ref.path[0], ref.path[1:]
+        value: Any = variables if head == "vars" else steps[str(head)]
+        for part in rest:
+            value = value[part]
+        return value
+
+    out: dict[str, Any] = {}
+    for name, text in declared.items():
+        try:
+            template = expr.parse_template(text) if isinstance(text, str) else None
+            out[name] = expr.render(template, lookup) if template is not None else text
+        except (expr.ExprError, KeyError, IndexError, TypeError):
+            out[name] = None
+    return out
+
+
+def _rrd(run_dir: Path, report: Repair) -> None:
+    rrd = run_dir / "run.rrd"
+    if not rrd.is_file():
+        return
+    rerun = str(rerun_executable())
+    env = dict(os.environ)
+
+    def verify(path: Path) -> bool:
+        done = subprocess.run(  # noqa: S603 (the rerun executable of this environment)
+            [rerun, "rrd", "verify", str(path)], capture_output=True, text=True, env=env, timeout=600
+        )
+        return done.returncode == 0
+
+    if verify(rrd):
+        report.recording = "complete"
+        return
+    fixed = run_dir / "run.rrd.repairing"
+    done = subprocess.run(  # noqa: S603 (the rerun executable of this environment)
+        [rerun, "rrd", "optimize", str(rrd), "-o", str(fixed)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    if done.returncode != 0 or not verify(fixed):
+        fixed.unlink(missing_ok=True)
+        report.recording = "unrepairable"
+        report.actions.append(f"run.rrd could not be repaired: {(done.stderr or done.stdout).strip()[:300]}")
+        return
+    os.replace(rrd, run_dir / "run.rrd.killed")
+    os.replace(fixed, rrd)
+    report.recording = "repaired"
+    report.actions.append("run.rrd repaired by `rerun rrd optimize` (the original kept as run.rrd.killed)")
+
+
+def repair_run(run_dir: Path, *, force: bool = False) -> Repair:
+    """Make a killed run's record whole and mark it ``killed`` (see the module's docstring)."""
+    events_path = run_dir / "events.jsonl"
+    if not events_path.is_file():
+        raise MicroalignError(f"{run_dir}: not a run folder (no events.jsonl)")
+    summary_path = run_dir / "summary.json"
+    if summary_path.is_file() and not force:
+        try:
+            status = json.loads(summary_path.read_text(encoding="utf-8")).get("status")
+        except (OSError, json.JSONDecodeError, AttributeError):
+            status = None
+        if status is not None:
+            raise MicroalignError(f"{run_dir}: the run ended ({status}): nothing to repair")
+    report = Repair(run_dir)
+    lines, torn = _split_torn(events_path, run_dir / "events.torn")
+    if torn:
+        report.actions.append("a torn last line of events.jsonl moved to events.torn")
+    events = [json.loads(line) for line in lines]
+    report.events = len(events)
+    created: dict[str, Any] = next((e for e in events if e.get("event") == "run_created"), {})
+    steps: dict[str, Any] = {}
+    running: dict[int, str] = {}
+    executed = 0
+    last_error: dict[str, Any] | None = None
+    for e in events:
+        kind = e.get("event")
+        if kind == "step_started":
+            running[e.get("seq", -1)] = e.get("step", "?")
+            executed += 1
+        elif kind == "step_finished":
+            running.pop(e.get("seq", -1), None)
+            if e.get("status") == "ok":
+                steps[e["step"]] = e.get("outputs", {})
+                report.steps_finished += 1
+            elif e.get("error"):
+                last_error = {"kind": "StepFailed", "message": e.get("error"), "step": e.get("step")}
+        elif kind == "step_skipped":
+            steps.pop(e.get("step"), None)
+            executed += 1
+        elif kind == "repeat_finished" and e.get("id"):
+            steps[e["id"]] = {"iterations": e.get("iterations"), "converged": e.get("converged")}
+        elif kind == "run_finished":
+            raise MicroalignError(
+                f"{run_dir}: the run finished ({e.get('status')}) but has no summary.json; not a kill"
+            )
+    report.running = next(iter(running.values()), None)
+    where = f" during step {report.running!r}" if report.running else ""
+    message = f"the run's process ended without finishing (killed?){where}"
+    frames = run_dir / "frames" / "frames.jsonl"
+    if frames.is_file():
+        good, torn_frames = _split_torn(frames, run_dir / "frames" / "frames.torn")
+        report.frames = len(good)
+        if torn_frames:
+            report.actions.append("a torn last line of frames/frames.jsonl moved to frames/frames.torn")
+    _rrd(run_dir, report)
+    name = run_dir.name
+    summary = {
+        "run_id": created.get("run_id", name.rsplit("-", 1)[-1]),
+        "recipe": created.get("recipe", "?"),
+        "recipe_file": created.get("file"),
+        "run_dir": str(run_dir),
+        "status": "killed",
+        "dry_run": bool(created.get("dry_run", False)),
+        "emulated": bool(created.get("emulated", False)),
+        "started_wall": created.get("started_wall"),
+        "duration_s": round(float(events[-1].get("t_s", 0.0)), 6) if events else 0.0,
+        "steps_executed": executed,
+        "outputs": _outputs(run_dir, steps),
+        "steps": steps,
+        "error": {
+            "kind": "killed",
+            "message": message,
+            **({"step": report.running} if report.running else {}),
+        },
+        "device_problems": [],
+        "repaired": report.as_json(),
+    }
+    if last_error is not None:
+        summary["last_step_error"] = last_error
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8")
+    os.replace(tmp, summary_path)
+    with events_path.open("a", encoding="utf-8") as f:
+        last_t = events[-1].get("t_s", 0.0) if events else 0.0
+        f.write(
+            json.dumps(
+                {
+                    "t_s": last_t,
+                    "event": "run_finished",
+                    "status": "killed",
+                    "error": summary["error"],
+                    "repaired": True,
+                }
+            )
+            + "\n"
+        )
+    report.actions.append("summary.json rebuilt from the events; the run marked killed")
+    (run_dir / "repair.json").write_text(json.dumps(report.as_json(), indent=2) + "\n", encoding="utf-8")
+    return report
