@@ -301,9 +301,10 @@ def serve_web(rrd: Path, web_port: int | None = None, data_port: int | None = No
     port = web_port or _free_port()
     # The viewer also hosts a gRPC proxy, by default on 9876: a second replay, or a live
     # viewer, would make it exit with "address in use", so it gets a free port of its own.
+    # --serve-web, not --web-viewer: the latter also opens the system's browser on the proxy.
     cmd = [
         str(exe),
-        "--web-viewer",
+        "--serve-web",
         "--bind",
         _HOST,
         "--web-viewer-port",
