@@ -36,7 +36,14 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     r = sub.add_parser("run", help="run a recipe", description="Run a recipe and record it.")
-    r.add_argument("recipe", type=Path, help="the recipe file (YAML)")
+    r.add_argument("recipe", type=Path, nargs="?", help="the recipe file (YAML)")
+    r.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        metavar="RUN_DIR",
+        help="continue a failed, aborted or killed run from the step that did not finish, into its record",
+    )
     r.add_argument(
         "--dry-run",
         action="store_true",
@@ -266,7 +273,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     from microalign.engine.runner import Runner
 
     plugins = _plugins(args.plugin)
-    compiled = load_recipe(args.recipe, plugins.registry, args.sets)
+    resume = None
+    if args.resume is not None:
+        compiled, resume, recipe_dir = _resumed(args, plugins)
+        args.dry_run, args.emulate = (
+            bool(resume.previous.get("dry_run")),
+            bool(resume.previous.get("emulated")),
+        )
+    elif args.recipe is None:
+        raise UsageError("run: give a recipe file, or --resume RUN_DIR")
+    else:
+        compiled = load_recipe(args.recipe, plugins.registry, args.sets)
+        recipe_dir = args.recipe.resolve().parent
     if compiled.calibration is not None:  # a broken file is refused before any device opens
         plugins.pm.hook.microalign_check_calibration(path=compiled.calibration)
     logs = args.logs or Path(os.environ.get("MICROALIGN_LOGS", "logs"))
@@ -284,7 +302,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         emulate=args.emulate,
         logs_dir=logs,
         recording=recording,
-        recipe_dir=args.recipe.resolve().parent,
+        recipe_dir=recipe_dir,
+        resume=resume,
     )
     result = runner.run()
     s = result.summary
@@ -294,6 +313,40 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         print_result(s, sys.stdout)
     return {"succeeded": EXIT_OK, "aborted": EXIT_ABORTED}.get(result.status, EXIT_FAILED)
+
+
+class UsageError(Exception):
+    """The command line is wrong: the message says how."""
+
+
+def _resumed(args: argparse.Namespace, plugins: Any) -> tuple[Any, Any, Path]:
+    """The run to resume: its recipe as recorded, compiled as the original was (relative paths
+    from the original recipe's folder), and where it continues."""
+    from microalign.engine.check import check
+    from microalign.engine.errors import MicroalignError
+    from microalign.engine.load import apply_override
+    from microalign.engine.resume import plan_resume, resumable
+    from microalign.engine.source import load_file
+
+    run_dir: Path = args.resume
+    if args.recipe is not None or args.dry_run or args.emulate:
+        raise UsageError(
+            "run --resume: the run's own recipe and mode are used; give no recipe, --dry-run or --emulate"
+        )
+    resolved = run_dir / "recipe.resolved.yaml"
+    if not resolved.is_file():
+        raise MicroalignError(f"{run_dir}: not a run folder (no recipe.resolved.yaml)")
+    previous = resumable(run_dir)
+    recipe_dir = Path(str(previous.get("recipe_dir") or run_dir))
+    if not recipe_dir.is_dir():
+        raise MicroalignError(
+            f"{run_dir}: the recipe's folder {recipe_dir} is gone: its relative paths (calibration) cannot be found"
+        )
+    src = load_file(resolved, lenient=True)
+    for text in args.sets:
+        apply_override(src, text)
+    compiled = check(src, plugins.registry, recipe_dir)
+    return compiled, plan_resume(run_dir, compiled), recipe_dir
 
 
 def cmd_plugins(args: argparse.Namespace) -> int:
@@ -570,6 +623,9 @@ def main(argv: list[str] | None = None) -> int:
 
         if isinstance(exc, RecipeError):
             print(exc, file=sys.stderr)
+            return EXIT_USAGE
+        if isinstance(exc, UsageError):
+            print(f"error: {exc}", file=sys.stderr)
             return EXIT_USAGE
         if isinstance(exc, MicroalignError):
             print(f"error: {exc}", file=sys.stderr)

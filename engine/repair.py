@@ -206,6 +206,7 @@ def repair_run(run_dir: Path, *, force: bool = False) -> Repair:
         "run_id": created.get("run_id", name.rsplit("-", 1)[-1]),
         "recipe": created.get("recipe", "?"),
         "recipe_file": created.get("file"),
+        "recipe_dir": created.get("recipe_dir"),
         "run_dir": str(run_dir),
         "status": "killed",
         "dry_run": bool(created.get("dry_run", False)),

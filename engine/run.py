@@ -49,6 +49,8 @@ class RunInfo:
     back at the start), for a platform ``stacking``, for a camera ``size_px``."""
     calibration: Path | None = None
     """The recipe's calibration file, if it has one."""
+    part: int = 0
+    """0 for a run; N for its Nth resumption (``run --resume``), recorded into the same folder."""
 
 
 @dataclass(frozen=True)

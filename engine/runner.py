@@ -34,6 +34,7 @@ from microalign.engine.observe import Observers
 from microalign.engine.protocols import Camera, FocusStage, Frame, GroundTruth, Manipulator, Platform
 from microalign.engine.record import RunRecord, jsonable, new_run_dir
 from microalign.engine.registry import device_refs
+from microalign.engine.resume import Resume
 from microalign.engine.run import RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
 from microalign.engine.signals import abort_on_sigterm, no_interrupts, step_alarm
 from microalign.engine.values import GrabbedFrame, LoggedValue
@@ -68,10 +69,12 @@ class Runner:
         recording: RecordingOptions | None = None,
         recipe_dir: Path | None = None,
         emulate: bool = False,
+        resume: Resume | None = None,
     ) -> None:
         self.c = compiled
         self.emulate = emulate and dry_run
         """Under a dry run, serial devices use their real drivers on emulators (``--emulate``)."""
+        self.resume = resume
         self.backing: dict[str, object] = {}
         """The fakes that emulators move (``--emulate``), by device name."""
         self.closers: list[Callable[[], None]] = []
@@ -87,6 +90,7 @@ class Runner:
         self.emulators: dict[str, Any] = {}
         self.keep_frames = False
         self.frames_seen = 0
+        self.resumed_from: str | None = None
         self.seq = 0
         self.aborted = False
         self.error: dict[str, Any] | None = None
@@ -94,29 +98,48 @@ class Runner:
     # ------------------------------------------------------------------ entry point
     def run(self) -> RunResult:
         name = self.c.recipe.name
-        try:
-            run_id, run_dir = new_run_dir(self.logs_dir, name, self.clock.wall())
-        except OSError as exc:
-            raise MicroalignError(
-                f"cannot create a run folder under {self.logs_dir}: {exc.strerror or exc}"
-            ) from None
+        resume = self.resume
+        if resume is not None:
+            run_id, run_dir = resume.run_id, resume.run_dir
+        else:
+            try:
+                run_id, run_dir = new_run_dir(self.logs_dir, name, self.clock.wall())
+            except OSError as exc:
+                raise MicroalignError(
+                    f"cannot create a run folder under {self.logs_dir}: {exc.strerror or exc}"
+                ) from None
         self.record = RunRecord(run_dir)
         specs = self.c.devices["fake" if self.dry_run else "real"]
         cameras = tuple(n for n, d in specs.items() if d.kind.provides(Camera))
         self.info = RunInfo(
             run_id, name, run_dir, self.dry_run, self.clock.wall(), self.recording, cameras, self.emulate
         )
-        src = self.c.source
-        self.record.write_recipe(src.data, None if src.overrides else _read_text(src.file))
-        self.record.event(
-            "run_created",
-            run_id=run_id,
-            recipe=name,
-            dry_run=self.dry_run,
-            emulated=self.emulate,
-            file=self.c.source.file,
-            started_wall=self.info.started_wall,
-        )
+        items = self.c.steps
+        if resume is not None:
+            self.info = replace(self.info, part=resume.part)
+            items = self.c.steps[resume.skip :]
+            self.outputs.update(resume.outputs)
+            self.step_status.update(dict.fromkeys(resume.outputs, "ok"))
+            self.seq = int(resume.previous.get("steps_executed", 0))
+            self.frames_seen = resume.frames
+            first = items[0] if items else None
+            self.resumed_from = getattr(first, "id", None) or (f"item {resume.skip + 1}" if first else None)
+            self.record.event(
+                "run_resumed", part=resume.part, from_step=self.resumed_from, reused=sorted(resume.outputs)
+            )
+        else:
+            src = self.c.source
+            self.record.write_recipe(src.data, None if src.overrides else _read_text(src.file))
+            self.record.event(
+                "run_created",
+                run_id=run_id,
+                recipe=name,
+                dry_run=self.dry_run,
+                emulated=self.emulate,
+                file=self.c.source.file,
+                recipe_dir=str(self.recipe_dir.resolve()),
+                started_wall=self.info.started_wall,
+            )
         t0 = time.perf_counter()
         status: RunStatus = "failed"
         truth_initial: dict[str, Any] = {}
@@ -129,10 +152,12 @@ class Runner:
                     self.info, devices=self.describe_devices(), calibration=self.c.calibration
                 )
                 self.keep_frames = self.recording.frames and self.obs.wants_frames
+                if self.resume is not None and self.resume.state:
+                    self.restore(self.resume.state)
                 self.obs.run_started(self.info)
                 started = True
                 self.record.event("run_started")
-                self.run_items(self.c.steps, ())
+                self.run_items(items, ())
                 status = "succeeded"
             except (KeyboardInterrupt, RunAborted):
                 status = "aborted"
@@ -248,6 +273,23 @@ class Runner:
                 except MicroalignError:
                     state[name] = None
         return state
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Resuming: put every moving device back where the record last saw it (a device that is
+        there already does not move; one outside its limits is refused before it moves)."""
+        for name, value in state.items():
+            dev = self.devices.get(name)
+            if value is None or dev is None:
+                continue
+            if isinstance(dev, Manipulator):
+                x, y, z = (float(v) for v in value)
+                dev.move_to((x, y, z))
+            elif isinstance(dev, Platform):
+                tx, ty = (float(v) for v in value)
+                dev.rotate_to((tx, ty))
+            elif isinstance(dev, FocusStage):
+                dev.move_to(float(value))
+        self.record.event("devices_restored", state=dict(state))
 
     def frame_grabbed(self, info: StepInfo, camera: str, frame: Frame) -> None:
         grabbed = GrabbedFrame(
@@ -371,7 +413,13 @@ class Runner:
         self.outputs[step.id] = outputs
         self.step_status[step.id] = "ok"
         self.record.event(
-            "step_finished", step=step.id, seq=info.seq, status="ok", duration_s=duration, outputs=outputs
+            "step_finished",
+            step=step.id,
+            seq=info.seq,
+            status="ok",
+            duration_s=duration,
+            outputs=outputs,
+            state=self.device_state(),
         )
         self.obs.step_finished(self.info, info, StepResult("ok", duration, outputs))
 
@@ -476,6 +524,7 @@ class Runner:
             "run_id": self.info.run_id,
             "recipe": self.c.recipe.name,
             "recipe_file": self.c.source.file,
+            "recipe_dir": str(self.recipe_dir.resolve()),
             "run_dir": str(self.info.run_dir),
             "status": status,
             "dry_run": self.dry_run,
@@ -488,6 +537,22 @@ class Runner:
             "error": self.error,
             "device_problems": problems,
         }
+        if self.resume is not None:
+            before = self.resume.previous
+            for key in ("recipe_file", "recipe_dir"):
+                summary[key] = before.get(key, summary[key])
+            summary["started_wall"] = before.get("started_wall", summary["started_wall"])
+            summary["duration_s"] = round(float(before.get("duration_s") or 0.0) + duration, 6)
+            summary["resumed"] = [
+                *(before.get("resumed") or []),
+                {
+                    "part": self.resume.part,
+                    "after": before.get("status"),
+                    "from_step": self.resumed_from,
+                    "reused_steps": len(self.resume.outputs),
+                    "duration_s": round(duration, 6),
+                },
+            ]
         if truth_initial or truth_final:
             summary["truth"] = _merge_truth(truth_initial, truth_final)
         summary = jsonable(summary)
