@@ -90,6 +90,16 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--no-rrd", action="store_true", help="do not write run.rrd (events and summary only)")
     r.add_argument(
+        "--plan",
+        action="store_true",
+        help="a dry run (unless --emulate) that also prints every move the steps commanded",
+    )
+    r.add_argument(
+        "--no-preflight",
+        action="store_true",
+        help="skip the pre-flight dry run that checks a real run's moves against the real devices' limits",
+    )
+    r.add_argument(
         "--no-frames", action="store_true", help="do not keep the grabbed frames in frames/ (PNG, lossless)"
     )
 
@@ -102,6 +112,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="PATH=VALUE",
         dest="sets",
         help="check with these overrides applied",
+    )
+    v.add_argument(
+        "--deep",
+        action="store_true",
+        help="also dry-run each recipe on the simulated bench, checking every commanded move against the "
+        "real devices' limits (the pre-flight of a real run)",
     )
 
     pl = sub.add_parser("plugins", help="list step and device types with their parameters")
@@ -261,6 +277,21 @@ def cmd_validate(args: argparse.Namespace) -> int:
             bad += 1
             print(exc, file=sys.stderr)
             continue
+        if args.deep:
+            from microalign.engine.preflight import preflight
+
+            report = preflight(c, plugins, Path(path).resolve().parent)
+            if report.violation or report.problem:
+                bad += 1
+                what = "a move breaks a limit" if report.violation else "the dry run failed"
+                print(f"{path}: pre-flight: {what}: {report.violation or report.problem}", file=sys.stderr)
+                continue
+            for note in report.notes:
+                print(f"{path}: pre-flight: note: {note}", file=sys.stderr)
+            print(
+                f"{path}: ok ({len(c.ids)} steps, {len(c.recipe.devices)} devices; pre-flight: {len(report.plan)} moves within limits)"
+            )
+            continue
         print(f"{path}: ok ({len(c.ids)} steps, {len(c.recipe.devices)} devices)")
     return EXIT_USAGE if bad else EXIT_OK
 
@@ -287,6 +318,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         recipe_dir = args.recipe.resolve().parent
     if compiled.calibration is not None:  # a broken file is refused before any device opens
         plugins.pm.hook.microalign_check_calibration(path=compiled.calibration)
+    if args.plan and not args.emulate:
+        args.dry_run = True
+    limits = _preflight(args, compiled, plugins, recipe_dir) if resume is None else {}
     logs = args.logs or Path(os.environ.get("MICROALIGN_LOGS", "logs"))
     console = None
     if not args.json:
@@ -304,15 +338,57 @@ def cmd_run(args: argparse.Namespace) -> int:
         recording=recording,
         recipe_dir=recipe_dir,
         resume=resume,
+        limits=limits,
     )
     result = runner.run()
     s = result.summary
     if args.json:
         keys = ("run_dir", "status", "outputs", "steps", "truth", "error")
-        print(json.dumps({k: s[k] for k in keys if k in s}))
+        out = {k: s[k] for k in keys if k in s}
+        print(json.dumps(out | ({"plan": runner.plan} if args.plan else {})))
     else:
+        if args.plan:
+            from microalign.engine.preflight import format_plan
+
+            print(format_plan(runner.plan))
         print_result(s, sys.stdout)
     return {"succeeded": EXIT_OK, "aborted": EXIT_ABORTED}.get(result.status, EXIT_FAILED)
+
+
+def _preflight(args: argparse.Namespace, compiled: Any, plugins: Any, recipe_dir: Path) -> dict[str, Any]:
+    """A real run's pre-flight (see engine/preflight.py): refuse the run on a violation; return
+    the real devices' limits, which the real run checks on every move too."""
+    from microalign.engine.errors import MicroalignError
+    from microalign.engine.preflight import needs_preflight, preflight
+
+    if args.dry_run or args.emulate or args.no_preflight or not needs_preflight(compiled):
+        return {}
+    missing = [n for n, s in compiled.recipe.devices.items() if s.use and n not in compiled.devices["fake"]]
+    if missing:
+        print(
+            "warning: pre-flight skipped: device(s) " + ", ".join(map(repr, missing)) + " have no 'fake:'",
+            file=sys.stderr,
+        )
+        return {}
+    report = preflight(compiled, plugins, recipe_dir)
+    if report.violation:
+        raise MicroalignError(
+            f"pre-flight on the simulated bench: {report.violation}. No device was opened "
+            "(--no-preflight skips this check)"
+        )
+    for note in report.notes:
+        print(f"warning: pre-flight: {note}", file=sys.stderr)
+    if report.problem:
+        print(
+            f"warning: pre-flight: the dry run failed ({report.problem}); the moves after it are unchecked",
+            file=sys.stderr,
+        )
+    else:
+        print(
+            f"pre-flight: {len(report.plan)} moves on the simulated bench within the real devices' limits",
+            file=sys.stderr,
+        )
+    return report.limits
 
 
 class UsageError(Exception):

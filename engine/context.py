@@ -9,7 +9,15 @@ from typing import Any, TypeVar, cast
 
 from microalign.engine.clock import Clock
 from microalign.engine.errors import MicroalignError, RunAborted, StepTimeout
-from microalign.engine.protocols import Camera, Frame, GroundTruth
+from microalign.engine.protocols import (
+    Camera,
+    FocusStage,
+    Frame,
+    GroundTruth,
+    Manipulator,
+    Platform,
+    Stacking,
+)
 from microalign.engine.run import StepInfo
 from microalign.engine.values import (
     CameraFrame,
@@ -149,6 +157,7 @@ class StepContext:
         cancelled: Callable[[], bool] = lambda: False,
         run_dir: Path | None = None,
         on_grab: Callable[[str, Frame], None] | None = None,
+        on_move: Callable[[str, str, Any], None] | None = None,
     ) -> None:
         self.step = step
         self.run_dir = run_dir
@@ -161,6 +170,7 @@ class StepContext:
         self._deadline = deadline
         self._cancelled = cancelled
         self._on_grab = on_grab
+        self._on_move = on_move
 
     def device(self, name: str, kind: type[T]) -> T:
         """The device ``name``, checked to provide ``kind`` (a Protocol of engine.protocols)."""
@@ -174,6 +184,13 @@ class StepContext:
         found = _lookup(self._devices, name, kind, who)
         if self._on_grab is not None and kind is Camera and isinstance(found, Camera):
             return cast(T, _RecordedCamera(name, found, self._on_grab))
+        if self._on_move is not None:
+            if kind is Manipulator and isinstance(found, Manipulator):
+                return cast(T, _WatchedManipulator(name, found, self._on_move))
+            if kind is Platform and isinstance(found, Platform):
+                return cast(T, _WatchedPlatform(name, found, self._on_move))
+            if kind is FocusStage and isinstance(found, FocusStage):
+                return cast(T, _WatchedFocusStage(name, found, self._on_move))
         return found
 
     def check_cancelled(self) -> None:
@@ -217,6 +234,94 @@ class _RecordedCamera:
 
     def __getattr__(self, attr: str) -> Any:
         return getattr(self._camera, attr)
+
+
+class _Watched:
+    """A moving device as a step sees it: every commanded target is told to the run (which
+    records it and checks it against the limits it knows) before the device moves."""
+
+    def __init__(self, name: str, device: Any, on_move: Callable[[str, str, Any], None]) -> None:
+        self._name = name
+        self._device = device
+        self._on_move = on_move
+
+    def open(self) -> None:
+        """The engine opens devices; a step does not."""
+        self._device.open()
+
+    def stop(self) -> None:
+        """Stop the device."""
+        self._device.stop()
+
+    def close(self) -> None:
+        """The engine closes devices; a step does not."""
+        self._device.close()
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(self._device, attr)
+
+
+class _WatchedFocusStage(_Watched):
+    def move_to(self, position_um: float) -> None:
+        """Tell the run, then move."""
+        self._on_move(self._name, "move_to", float(position_um))
+        self._device.move_to(position_um)
+
+    def position_um(self) -> float:
+        """The device's reading."""
+        return float(self._device.position_um())
+
+    def limits_um(self) -> tuple[float, float]:
+        """The device's limits."""
+        lo, hi = self._device.limits_um()
+        return lo, hi
+
+
+class _WatchedManipulator(_Watched):
+    def move_to(self, position_um: tuple[float, float, float]) -> None:
+        """Tell the run, then move."""
+        self._on_move(self._name, "move_to", [float(v) for v in position_um])
+        self._device.move_to(position_um)
+
+    def move_by(self, delta_um: tuple[float, float, float]) -> None:
+        """Tell the run the absolute target, then move."""
+        here = self._device.position_um()
+        self._on_move(
+            self._name, "move_by", [float(a) + float(d) for a, d in zip(here, delta_um, strict=True)]
+        )
+        self._device.move_by(delta_um)
+
+    def position_um(self) -> tuple[float, float, float]:
+        """The device's reading."""
+        x, y, z = self._device.position_um()
+        return x, y, z
+
+    def limits_um(self) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+        """The device's limits."""
+        x, y, z = self._device.limits_um()
+        return x, y, z
+
+
+class _WatchedPlatform(_Watched):
+    def rotate_to(self, angles_deg: tuple[float, float]) -> None:
+        """Tell the run, then turn."""
+        self._on_move(self._name, "rotate_to", [float(a) for a in angles_deg])
+        self._device.rotate_to(angles_deg)
+
+    def angles_deg(self) -> tuple[float, float]:
+        """The device's reading."""
+        x, y = self._device.angles_deg()
+        return x, y
+
+    def limits_deg(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """The device's limits."""
+        x, y = self._device.limits_deg()
+        return x, y
+
+    def stacking(self) -> Stacking:
+        """The device's stacking."""
+        value: Stacking = self._device.stacking()
+        return value
 
 
 class DeviceContext:

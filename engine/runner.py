@@ -23,6 +23,7 @@ from microalign.engine.context import DeviceContext, EmulationContext, StepConte
 from microalign.engine.diagnostics import Diagnostics, RecipeError
 from microalign.engine.errors import (
     DeviceError,
+    LimitError,
     MeasurementError,
     MicroalignError,
     PluginError,
@@ -70,11 +71,17 @@ class Runner:
         recipe_dir: Path | None = None,
         emulate: bool = False,
         resume: Resume | None = None,
+        limits: Mapping[str, Any] | None = None,
     ) -> None:
         self.c = compiled
         self.emulate = emulate and dry_run
         """Under a dry run, serial devices use their real drivers on emulators (``--emulate``)."""
         self.resume = resume
+        self.limits = dict(limits or {})
+        """Limits to check every commanded move against before the device moves (the pre-flight
+        of a real run checks the real devices' limits on the simulated bench)."""
+        self.plan: list[dict[str, Any]] = []
+        """Every move the steps commanded: step, device, command, absolute target."""
         self.backing: dict[str, object] = {}
         """The fakes that emulators move (``--emulate``), by device name."""
         self.closers: list[Callable[[], None]] = []
@@ -291,6 +298,30 @@ class Runner:
                 dev.move_to(float(value))
         self.record.event("devices_restored", state=dict(state))
 
+    def moved(self, info: StepInfo, device: str, command: str, target: Any) -> None:
+        """A step commands a move: record it, and refuse it if it breaks the limits given."""
+        self.plan.append(
+            {"step": info.id, "seq": info.seq, "device": device, "command": command, "target": target}
+        )
+        self.record.event("move", step=info.id, seq=info.seq, device=device, command=command, target=target)
+        limits = self.limits.get(device)
+        if limits is None:
+            return
+        values = target if isinstance(target, list) else [target]
+        ranges = [limits] if not isinstance(limits[0], list | tuple) else list(limits)
+        names = ("theta_x", "theta_y") if len(values) == 2 else ("x", "y", "z") if len(values) == 3 else ("",)
+        unit = "deg" if len(values) == 2 else "um"
+        for axis, value, (lo, hi) in zip(names, values, ranges, strict=False):
+            if not lo <= value <= hi:
+                what = f"{axis} = {value:g} {unit}" if axis else f"{value:g} {unit}"
+                shown = ", ".join(f"{v:g}" for v in values)
+                raise LimitError(
+                    device,
+                    f"{command}([{shown}])" if isinstance(target, list) else f"{command}({shown})",
+                    None,
+                    f"{what} is outside the limits [{lo:g}, {hi:g}] {unit} of the real device; nothing moved",
+                )
+
     def frame_grabbed(self, info: StepInfo, camera: str, frame: Frame) -> None:
         grabbed = GrabbedFrame(
             self.frames_seen, camera, frame.image, frame.timestamp_s, dict(frame.meta), self.device_state()
@@ -388,6 +419,7 @@ class Runner:
             lambda: self.aborted,
             self.info.run_dir,
             (lambda camera, frame: self.frame_grabbed(info, camera, frame)) if self.keep_frames else None,
+            lambda device, command, target: self.moved(info, device, command, target),
         )
         self.record.event(
             "step_started", step=step.id, use=step.kind.name, seq=info.seq, iteration=list(iteration)

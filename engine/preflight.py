@@ -1,0 +1,123 @@
+"""Pre-flight: a recipe run on the simulated bench first, every commanded move checked.
+
+Before a real run opens anything, ``microalign run`` (and ``validate --deep``) runs the recipe
+as a dry run, on each device's fake, with the limits of the *real* devices (as their drivers
+know them before opening: ``limits_um()`` / ``limits_deg()`` of the unopened driver). Every move
+a step commands, data-dependent ones included (a platform turn computed from measured poses),
+is checked against them before the fake moves; the first violation names the step, the device,
+the value and the limit. Nothing real is opened or moved. The same moves are the *plan* that
+``run --plan`` prints.
+
+The simulated bench is not the sample: the real run's measured values will differ a little,
+and the real run checks every move again before it is sent.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from microalign.engine.clock import RealClock
+from microalign.engine.compiled import Compiled
+from microalign.engine.context import DeviceContext
+from microalign.engine.observe import Observers
+from microalign.engine.plugins import Plugins
+from microalign.engine.protocols import FocusStage, Manipulator, Platform
+from microalign.engine.run import RecordingOptions
+from microalign.engine.runner import Runner
+
+__all__ = ["Preflight", "needs_preflight", "preflight", "real_limits"]
+
+
+@dataclass
+class Preflight:
+    """What the pre-flight found."""
+
+    plan: list[dict[str, Any]] = field(default_factory=list)
+    """Every move commanded on the simulated bench, in order."""
+    violation: str | None = None
+    """The first move outside a limit, or None."""
+    problem: str | None = None
+    """The simulated run failed for another reason: the moves after it are unchecked."""
+    notes: list[str] = field(default_factory=list)
+    """Devices whose limits could not be known before opening."""
+    limits: dict[str, Any] = field(default_factory=dict)
+
+
+def _moving(kind: Any) -> bool:
+    return any(kind.provides(p) for p in (Manipulator, Platform, FocusStage))
+
+
+def needs_preflight(compiled: Compiled) -> bool:
+    """Whether the recipe's real devices include hardware that moves (not simulated)."""
+    return any(_moving(d.kind) and not d.kind.simulated for d in compiled.devices["real"].values())
+
+
+def real_limits(compiled: Compiled, recipe_dir: Path) -> tuple[dict[str, Any], list[str]]:
+    """The limits of each real moving device, from its unopened driver; notes for the others."""
+    limits: dict[str, Any] = {}
+    notes: list[str] = []
+    for name, spec in compiled.devices["real"].items():
+        if not _moving(spec.kind) or spec.kind.simulated:
+            continue
+        try:
+            dev = spec.kind.cls(spec.params, DeviceContext(name, {}, RealClock(), recipe_dir))
+            value = dev.limits_deg() if isinstance(dev, Platform) else dev.limits_um()
+        except Exception as exc:  # a driver that needs its device to know: checked when it opens
+            notes.append(f"{name} ({spec.kind.name}): limits known only once it is open ({exc})")
+            continue
+        if value is None:
+            notes.append(f"{name} ({spec.kind.name}): limits known only once it is open")
+            continue
+        limits[name] = value
+    return limits, notes
+
+
+def preflight(compiled: Compiled, plugins: Plugins, recipe_dir: Path) -> Preflight:
+    """Dry-run ``compiled`` on its fakes with the real devices' limits checked on every move."""
+    limits, notes = real_limits(compiled, recipe_dir)
+    report = Preflight(notes=notes, limits=limits)
+    with tempfile.TemporaryDirectory(prefix="microalign-preflight-") as tmp:
+        runner = Runner(
+            compiled,
+            Observers(plugins.pm, on_error=lambda msg: None),
+            dry_run=True,
+            logs_dir=Path(tmp),
+            recording=RecordingOptions(enabled=False, frames=False),
+            recipe_dir=recipe_dir,
+            limits=limits,
+        )
+        result = runner.run()
+    report.plan = runner.plan
+    error = result.summary.get("error") or {}
+    if result.status != "succeeded":
+        if error.get("kind") == "LimitError":
+            report.violation = str(error.get("message"))
+        else:
+            report.problem = str(error.get("message") or result.status)
+    return report
+
+
+def format_plan(plan: list[dict[str, Any]]) -> str:
+    """The moves as a table: step, device, command, target."""
+    if not plan:
+        return "plan: no moves"
+    rows = [(str(m["step"]), str(m["device"]), str(m["command"]), _target(m["target"])) for m in plan]
+    widths = [max(len(r[i]) for r in [*rows, ("step", "device", "command", "target")]) for i in range(3)]
+    lines = [
+        f"plan: {len(plan)} moves",
+        "  "
+        + "  ".join(h.ljust(w) for h, w in zip(("step", "device", "command"), widths, strict=True))
+        + "  target",
+    ]
+    for r in rows:
+        lines.append("  " + "  ".join(c.ljust(w) for c, w in zip(r[:3], widths, strict=True)) + "  " + r[3])
+    return "\n".join(lines)
+
+
+def _target(value: Any) -> str:
+    if isinstance(value, list):
+        return "[" + ", ".join(f"{v:.4g}" for v in value) + "]"
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
