@@ -265,6 +265,13 @@ _UNCLOSED = {
 def _yaml_problem(file: str, exc: yaml.YAMLError, text: str) -> RecipeError:
     """PyYAML's error, reworded where its own words do not tell a user what to fix, and placed
     where the fault starts (the unclosed bracket, not the end of the file)."""
+    if isinstance(exc, yaml.reader.ReaderError):  # a control character: PyYAML gives an offset
+        before = text[: exc.position]
+        line, col = before.count("\n") + 1, exc.position - (before.rfind("\n") + 1) + 1
+        code = exc.character if isinstance(exc.character, int) else ord(str(exc.character)[:1] or "?")
+        return RecipeError(
+            file, line, col, f"invalid YAML: control character U+{code:04X} is not allowed in YAML text"
+        )
     problem_mark = getattr(exc, "problem_mark", None)
     context_mark = getattr(exc, "context_mark", None)
     mark = problem_mark or context_mark
@@ -318,7 +325,10 @@ def load_text(text: str, file: str = "<string>", *, lenient: bool = False) -> Lo
     in ``Located.problems`` instead, so that later checks can report theirs alongside."""
     if len(text.encode("utf-8", "surrogatepass")) > MAX_BYTES:
         raise RecipeError(file, 1, 1, f"file is larger than {MAX_BYTES // 1024} KiB; refusing it")
-    loader = _Loader(text)
+    try:
+        loader = _Loader(text)  # the reader refuses control characters here, before parsing
+    except yaml.YAMLError as exc:
+        raise _yaml_problem(file, exc, text) from None
     try:
         root = loader.get_single_node()
     except yaml.YAMLError as exc:

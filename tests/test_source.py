@@ -143,3 +143,16 @@ def test_any_text_loads_or_gives_located_errors(text: str) -> None:
             assert p.file == "fz.yaml" and p.line >= 1 and p.col >= 1 and p.message
     else:
         assert () in src.values
+
+
+@pytest.mark.parametrize(
+    ("text", "line", "col", "code"),
+    [("name: x\nsteps: []\n\x00\n", 3, 1, "0000"), ("name: x\x01\n", 1, 8, "0001")],
+)
+def test_a_control_character_is_a_located_error(text: str, line: int, col: int, code: str) -> None:
+    with pytest.raises(RecipeError) as info:
+        load_text(text, "r.yaml")
+    assert (
+        str(info.value)
+        == f"r.yaml:{line}:{col}: invalid YAML: control character U+{code} is not allowed in YAML text"
+    )
