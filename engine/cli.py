@@ -20,6 +20,10 @@ from typing import Any
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_ABORTED = 0, 1, 2, 130
 
 
+def _sets(parser: argparse.ArgumentParser, help: str) -> None:
+    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="sets", help=help)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="microalign",
@@ -55,14 +59,7 @@ def _parser() -> argparse.ArgumentParser:
         help="a dry run whose serial devices use their real drivers, talking to protocol emulators"
         " on pseudo-terminals that move the simulated bench",
     )
-    r.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="PATH=VALUE",
-        dest="sets",
-        help="override a recipe field, e.g. vars.seed=3 (value parsed as YAML; repeatable)",
-    )
+    _sets(r, "override a recipe field, e.g. vars.seed=3 (value parsed as YAML; repeatable)")
     r.add_argument(
         "--json",
         action="store_true",
@@ -105,14 +102,7 @@ def _parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("validate", help="check recipes without opening any device")
     v.add_argument("recipes", type=Path, nargs="+", help="recipe files")
-    v.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="PATH=VALUE",
-        dest="sets",
-        help="check with these overrides applied",
-    )
+    _sets(v, "check with these overrides applied")
     v.add_argument(
         "--deep",
         action="store_true",
@@ -139,14 +129,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument(
         "--recipe", type=Path, default=None, help="with --reexecute: this recipe instead of the run's own"
     )
-    rp.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="PATH=VALUE",
-        dest="sets",
-        help="with --reexecute: override a recipe field (repeatable)",
-    )
+    _sets(rp, "with --reexecute: override a recipe field (repeatable)")
     rp.add_argument(
         "--logs", type=Path, default=None, metavar="DIR", help="with --reexecute: where the new run goes"
     )
