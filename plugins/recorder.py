@@ -32,6 +32,7 @@ import time
 import urllib.parse
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from microalign.engine import values as v
@@ -152,6 +153,41 @@ def microalign_run_finished(run: RunInfo, summary: Mapping[str, Any]) -> None:
     level = _STATUS_LEVELS.get(status, "ERROR")
     _guard(state, state.seq, lambda: state.text(state.seq, line, level))
     _close(state)
+    if run.part:
+        _merge(run)
+
+
+def _rrd_name(run: RunInfo) -> str:
+    """``run.rrd``; a resumed part records into ``run.resume-N.rrd`` (merged at its end)."""
+    return RRD_NAME if not run.part else f"run.resume-{run.part}.rrd"
+
+
+def _merge(run: RunInfo) -> None:
+    """Merge a resumed part's recording into ``run.rrd`` with Rerun's own ``rerun rrd merge``
+    (one recording id: the viewer shows one run); on failure both files stay as they are."""
+    import subprocess
+    import sys
+
+    whole, part = run.run_dir / RRD_NAME, run.run_dir / _rrd_name(run)
+    if not part.is_file():
+        return
+    if not whole.is_file():
+        part.replace(whole)
+        return
+    rerun = Path(sys.executable).parent / "rerun"
+    merged = run.run_dir / "run.rrd.merging"
+    done = subprocess.run(  # noqa: S603 (the rerun executable of this environment)
+        [str(rerun), "rrd", "merge", str(whole), str(part), "-o", str(merged)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    if done.returncode != 0:
+        merged.unlink(missing_ok=True)
+        _log.warning("Rerun recorder: could not merge %s into %s: %s", part, whole, done.stderr.strip()[:300])
+        return
+    merged.replace(whole)
+    part.unlink()
 
 
 def _open(run: RunInfo) -> _Recording:
@@ -165,7 +201,7 @@ def _open(run: RunInfo) -> _Recording:
         rec = state.at(0)
         rec.set_log_time_enabled(False)
         notes: list[str] = []
-        sinks: list[Any] = [rr.FileSink(run.run_dir / RRD_NAME)]
+        sinks: list[Any] = [rr.FileSink(run.run_dir / _rrd_name(run))]
         sinks += [rr.GrpcSink(url) for url in _live_urls(run, rr, notes)]
         blueprint = _Blueprint(run)
         try:
