@@ -498,8 +498,13 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
     c.check_templates(out_templates, scope, None)
     calibration = None
     if recipe.calibration is not None:
-        calibration = (recipe_dir / recipe.calibration).resolve()
-        if not calibration.is_file():
+        try:
+            calibration = (recipe_dir / recipe.calibration).resolve()
+            found = calibration.is_file()
+        except (OSError, ValueError) as exc:  # a NUL in the name, a name too long for the OS
+            c.err(("calibration",), f"calibration file {recipe.calibration!r} cannot be looked for: {exc}")
+            calibration, found = None, True
+        if not found:
             c.err(
                 ("calibration",),
                 f"calibration file {recipe.calibration!r} not found (looked at {calibration})",

@@ -75,6 +75,11 @@ class _Tok:
     offset: int
 
 
+_MAX_DIGITS = 300
+"""Longer number literals are refused (Python refuses ints of over 4300 digits, and no recipe
+needs a number of more than a few dozen)."""
+
+
 def _tokenize(src: str) -> list[_Tok]:
     out: list[_Tok] = []
     pos = 0
@@ -220,6 +225,8 @@ class _Parser:
         t = self.tok
         if t.kind == "num":
             self.take()
+            if len(t.text) > _MAX_DIGITS:
+                raise ExprError(f"a number of {len(t.text)} characters is too long", t.offset)
             is_int = re.fullmatch(r"\d+", t.text) is not None
             return Const(int(t.text) if is_int else float(t.text), t.offset)
         if t.kind == "str":
@@ -255,7 +262,7 @@ class _Parser:
                 self.take()
                 neg = self.at("-") and self.take() is not None
                 t = self.tok
-                if t.kind != "num" or not t.text.isdigit():
+                if t.kind != "num" or not t.text.isdigit() or len(t.text) > _MAX_DIGITS:
                     raise ExprError("an index must be an integer literal", t.offset)
                 self.take()
                 path.append(-int(t.text) if neg else int(t.text))

@@ -69,6 +69,8 @@ class Located:
     checks stay quiet about them."""
     problems: list[Problem] = field(default_factory=list)
     """Problems found while loading that left the data usable (duplicate keys, refused tags)."""
+    line_lengths: list[int] = field(default_factory=list)
+    """Characters in each line of the source (an offset along a value must stay on its line)."""
 
     def is_invalid(self, path: Path_) -> bool:
         return tuple(path) in self.invalid
@@ -97,6 +99,9 @@ class Located:
     def error(self, path: Path_, message: str, *, key: bool = False, offset: int = 0) -> RecipeError:
         """A :class:`RecipeError` at ``path``; ``offset`` moves along a one-line value."""
         file, span = self.locate(path, key=key)
+        on_a_line = offset and file == self.file and 0 < span.line <= len(self.line_lengths)
+        if on_a_line and span.col + offset > self.line_lengths[span.line - 1] + 1:  # folded over lines
+            offset = 0
         return RecipeError(file, span.line, span.col + offset, message)
 
 
@@ -145,6 +150,7 @@ def _plain_scalar(text: str) -> Any:
     return text
 
 
+_MAX_DIGITS = 300  # a longer number is refused (Python refuses ints of over 4300 digits)
 _BAD = object()  # a scalar whose explicit tag does not fit its text (already reported)
 
 
@@ -202,6 +208,10 @@ class _Builder:
 
     def scalar(self, node: ScalarNode) -> Any:
         text = node.value
+        plain = node.style is None or getattr(node, "explicit_tag", False)
+        if len(text) > _MAX_DIGITS and plain and (_INT.fullmatch(text) or _FLOAT.fullmatch(text)):
+            self.fail(node, f"a number of {len(text)} characters is too long")
+            return _BAD
         if not getattr(node, "explicit_tag", False):
             return _plain_scalar(text) if node.style is None else text
         kind = node.tag.removeprefix(_CORE)
@@ -266,8 +276,8 @@ def _yaml_problem(file: str, exc: yaml.YAMLError, text: str) -> RecipeError:
     """PyYAML's error, reworded where its own words do not tell a user what to fix, and placed
     where the fault starts (the unclosed bracket, not the end of the file)."""
     if isinstance(exc, yaml.reader.ReaderError):  # a control character: PyYAML gives an offset
-        before = text[: exc.position]
-        line, col = before.count("\n") + 1, exc.position - (before.rfind("\n") + 1) + 1
+        lines = re.split("\r\n|[\r\n\x85\u2028\u2029]", text[: exc.position])  # YAML's line breaks
+        line, col = len(lines), len(lines[-1]) + 1
         code = exc.character if isinstance(exc.character, int) else ord(str(exc.character)[:1] or "?")
         return RecipeError(
             file, line, col, f"invalid YAML: control character U+{code:04X} is not allowed in YAML text"
@@ -338,6 +348,7 @@ def load_text(text: str, file: str = "<string>", *, lenient: bool = False) -> Lo
     finally:
         loader.dispose()
     builder = _Builder(file)
+    builder.out.line_lengths = [len(x) for x in re.split("\r\n|[\r\n\x85\u2028\u2029]", text)]
     if root is None:
         builder.out.values[()] = Span(1, 1)
         return builder.out
@@ -369,6 +380,8 @@ def load_file(path: str | Path, *, lenient: bool = False) -> Located:
         raise RecipeError(name, 1, 1, "is a directory, not a file") from None
     except OSError as exc:
         raise RecipeError(name, 1, 1, f"cannot read: {exc.strerror}") from None
+    except ValueError as exc:  # a NUL in the path
+        raise RecipeError(name, 1, 1, f"cannot read: {exc}") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

@@ -85,6 +85,10 @@ _AXES = ("k_x, along u", "k_y, along v")
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 # lists of fixed length rather than tuples: a short tuple reads as a "missing key" to a user
 Row = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+RotationRow = Annotated[
+    list[Annotated[float, Field(allow_inf_nan=False, ge=-1.5, le=1.5)]], Field(min_length=3, max_length=3)
+]
+"""A rotation's row: its entries lie in [-1, 1]; beyond 1.5 no tolerance makes it one."""
 Pair = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 
 
@@ -129,7 +133,7 @@ class _Uncertainty(_Model):
 
 
 class _Camera(_Model):
-    rotation: Annotated[list[Row], Field(min_length=3, max_length=3)] = Field(
+    rotation: Annotated[list[RotationRow], Field(min_length=3, max_length=3)] = Field(
         description="^M R_c as three rows; its columns are n (image u), o (image v), a (optical axis)."
     )
     scale_um_per_px: Pair = Field(description="(k_x, k_y): um per pixel along u and v.")
@@ -362,6 +366,8 @@ def save_calibration(cal: Calibration, path: str | Path) -> None:
     ]
     if cal.made.residuals_px is None:
         lines.append("  residuals_px: null")
+    elif not cal.made.residuals_px:
+        lines.append("  residuals_px: {}")
     else:
         lines.append("  residuals_px:")
         lines += [f"    {json.dumps(k)}: {_num(v)}" for k, v in cal.made.residuals_px.items()]

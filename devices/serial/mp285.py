@@ -283,7 +283,10 @@ class MP285:
         steps = um_to_steps((target[0], target[1], target[2]))
         start = self._last if self._last is not None else self._read_position("c (get position)")
         distance_um = math.dist(start, steps) * STEP_UM
-        wait = distance_um / self.params.speed_um_per_s + self.params.move_margin_s
+        # a position read with a corrupted byte cannot be detected: never wait for more than
+        # the longest move the limits allow
+        longest_um = math.dist(*zip(*self.params.limits_um, strict=True))
+        wait = min(distance_um, longest_um) / self.params.speed_um_per_s + self.params.move_margin_s
         t0 = time.monotonic()
         self._command(encode_move(steps), command, lambda c: self._ack(c, timeout_s=wait, moving=True))
         log.debug("%s: moved %.2f um in %.3f s", self._name, distance_um, time.monotonic() - t0)

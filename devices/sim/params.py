@@ -8,6 +8,7 @@ proper rotation (SVD polar factor), and the printed scales.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
 import numpy as np
@@ -46,7 +47,8 @@ ORTHONORMAL_TOLERANCE = 0.02
 
 
 def _unit(v: Vec3) -> Vec3:
-    norm = float(np.linalg.norm(v))
+    scale = max(abs(float(c)) for c in v)  # scaled first: (1e308, 1e308, 0) has a direction too
+    norm = scale * float(np.linalg.norm([float(c) / scale for c in v])) if 0 < scale < math.inf else 0.0
     if norm < 1e-9:
         raise ValueError(
             f"{list(v)} is a zero vector and has no direction: give a non-zero "
