@@ -121,6 +121,12 @@ def serial() -> dict[str, float]:
     return {**bench_position_reads(), **bench_emulated_run()}
 
 
+def soak() -> dict[str, object]:
+    from bench_soak import bench_soak
+
+    return bench_soak()
+
+
 TARGETS = {
     "pose_error_mean_deg": ("<=", 0.05),
     "pose_error_max_deg": ("<=", 0.1),
@@ -139,12 +145,13 @@ TARGETS = {
     "cli_help_s": ("<=", 0.15),
     "render_ms_per_frame": ("<=", 30.0),
     "emulated_align_true_deg": ("<=", 0.05),
+    "soak_rss_growth_mb": ("<=", 20.0),
 }
 
 
 def main() -> int:
     figures: dict[str, object] = {}
-    for part in (engine_overhead, cli_help, render, pipeline, serial):
+    for part in (engine_overhead, cli_help, render, pipeline, serial, soak):
         print(f"bench: {part.__name__} ...", file=sys.stderr, flush=True)
         figures.update(part())
     versions = {}
