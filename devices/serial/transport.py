@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
+import termios
 import threading
 import time
 from collections.abc import Callable
@@ -24,6 +25,10 @@ from microalign.engine.errors import TransportError
 __all__ = ["ReplyTimeout", "SerialLink", "release_link", "shared_link"]
 
 log = logging.getLogger("microalign.devices.serial")
+
+
+_PORT_ERRORS = (OSError, serial.SerialException, termios.error)
+"""What a port that went away raises: pyserial lets termios' own error through in places."""
 
 
 class ReplyTimeout(TransportError):
@@ -95,7 +100,7 @@ class SerialLink:
         if port is not None:
             try:
                 port.close()
-            except (OSError, serial.SerialException) as exc:  # closing must not fail a stop
+            except _PORT_ERRORS as exc:  # closing must not fail a stop
                 log.debug("%s: closing %s: %s", self.device, self.port, exc)
 
     def _port(self, command: str) -> serial.Serial:
@@ -118,7 +123,7 @@ class SerialLink:
             stale = b""
             while waiting := port.in_waiting:
                 stale += port.read(waiting)
-        except (OSError, serial.SerialException) as exc:
+        except _PORT_ERRORS as exc:
             raise self._closed(command, b"", exc) from None
         if stale:
             log.warning("%s: %s: discarded %d stale byte(s) %r", self.device, command, len(stale), stale)
@@ -133,7 +138,7 @@ class SerialLink:
             port.flush()
         except serial.SerialTimeoutException:
             raise TransportError(self.device, command, None, "the write timed out") from None
-        except (OSError, serial.SerialException) as exc:
+        except _PORT_ERRORS as exc:
             raise self._closed(command, b"", exc) from None
 
     def read_exact(self, n: int, command: str, timeout_s: float | None = None) -> bytes:
@@ -179,7 +184,7 @@ class SerialLink:
             try:
                 port.timeout = min(left, 0.25)  # pyserial reconfigures the port: it fails on a hang-up too
                 buf += port.read(n)
-            except (OSError, serial.SerialException) as exc:
+            except _PORT_ERRORS as exc:
                 raise self._closed(command, buf, exc) from None
         log.debug("%s: %s <- %r", self.device, command, buf)
         return buf
@@ -193,7 +198,7 @@ class SerialLink:
             while (left := deadline - time.monotonic()) > 0:
                 port.timeout = left
                 buf += port.read(max(1, port.in_waiting))
-        except (OSError, serial.SerialException) as exc:
+        except _PORT_ERRORS as exc:
             raise self._closed(command, buf, exc) from None
         log.debug("%s: %s <- %r (drained)", self.device, command, buf)
         return buf

@@ -317,6 +317,20 @@ def check_ended(
 
 
 # ---------------------------------------------------------------------- MP-285
+def open_patiently(dev: Any) -> None:
+    """Open with a few tries: the short reply timeout fuzzing needs is for the fuzzed calls; on
+    a loaded machine the emulator's thread can miss it while the rig is being set up."""
+    for attempt in range(5):
+        try:
+            dev.open()
+            return
+        except TransportError:
+            dev.close()
+            if attempt == 4:
+                raise
+            time.sleep(0.2)
+
+
 def _ctx(name: str, devices: dict[str, object]) -> DeviceContext:
     return DeviceContext(name, devices, RealClock(), Path("."))
 
@@ -338,7 +352,7 @@ def mp285() -> Iterator[MP285Rig]:
     params = MP285Params(port=emu.path, timeout_s=TIMEOUT_S, move_margin_s=MOVE_MARGIN_S)
     dev = MP285(params, _ctx("manipulator", devices))
     try:
-        dev.open()
+        open_patiently(dev)
         yield MP285Rig(emu, dev, sim)
     finally:
         dev.stop()
@@ -450,7 +464,7 @@ def _zaber(checksum: bool) -> Iterator[ZaberRig]:
     )
     stage = ZaberFocusStage(params, _ctx("focus_L", devices))
     try:
-        stage.open()
+        open_patiently(stage)
         yield ZaberRig(emu, stage, sim, "checksummed" if checksum else "plain")
     finally:
         stage.close()
