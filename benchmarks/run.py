@@ -146,6 +146,10 @@ TARGETS = {
     "render_ms_per_frame": ("<=", 30.0),
     "emulated_align_true_deg": ("<=", 0.05),
     "soak_rss_growth_mb": ("<=", 20.0),
+    "soak_failed_runs": ("<=", 0),
+    "soak_threads_leaked": ("<=", 0),
+    "soak_fds_leaked": ("<=", 0),
+    "soak_sockets_leaked": ("<=", 0),
 }
 
 
