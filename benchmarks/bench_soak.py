@@ -17,9 +17,9 @@ after the last warm-up run and ``S_k`` the sample after measured run ``k``:
 - ``soak_rss_growth_mb``: ``max_k RSS(S_k) - RSS_B``, in MB of 2**20 bytes: the peak of the
   after-run RSS over the measured runs (not the transient peak inside a run) minus ``RSS_B``,
   the median after-run RSS of the last three warm-up runs. The median because glibc keeps
-  some of a run's freed frame buffers, so the RSS after a run wanders by +-10 MB from run to run
-  with no leak (measured: after ``malloc_trim(0)`` it is flat within 1 MB); one unlucky sample
-  must not set the baseline;
+  some of a run's freed frame buffers, so the RSS after a run wanders by up to 20 MB either way
+  from run to run with no leak (measured: after ``gc.collect()`` and ``malloc_trim(0)`` it grew
+  2 MB over 120 runs); one unlucky sample must not set the baseline;
 - ``soak_rss_slope_mb_per_100``: least-squares slope of ``RSS(S_k)`` over ``k``, per 100 runs
   (a leak shows as a steady slope, a cache filling as a step that then stays flat);
 - ``soak_threads_leaked``, ``soak_fds_leaked``, ``soak_sockets_leaked``: the count after the

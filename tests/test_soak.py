@@ -5,9 +5,8 @@ behind. Runs 1-3 are warm-up (imports, OpenCV's and Rerun's process-wide thread 
 simulator's bounded caches); runs 4-12 are compared.
 
 Memory: RSS is sampled after ``gc.collect()`` and glibc's ``malloc_trim(0)``. Untrimmed, the RSS
-after a run wanders by +-10 MB with no leak (glibc keeps some freed frame buffers; measured over
-60 runs), which a tight bound would trip on; trimmed, it is flat within about 1 MB from run 3
-on. The leaks worth catching are far above ``RSS_BOUND_MB`` over the 8 compared runs: with the
+after a run wanders by up to 20 MB either way with no leak (glibc keeps some freed frame
+buffers), which a tight bound would trip on; trimmed, it grew 2 MB over 120 runs (measured). The leaks worth catching are far above ``RSS_BOUND_MB`` over the 8 compared runs: with the
 recorder's Rerun clean-up off, the trimmed RSS grew 30 MB in 4 runs (and 4 OS threads a run:
 the recorder opens two streams a run, the blueprint's and the run's); a run's frames kept alive
 are ~58 frames of 1.2 MB, ~70 MB a run. Without ``malloc_trim`` (not glibc) the bound is the
