@@ -19,10 +19,18 @@ from typing import Any, Literal, TypeVar
 from pydantic import BaseModel, ValidationError
 
 from microalign.engine import expr
-from microalign.engine.compiled import Compiled, CompiledDevice, CompiledRepeat, CompiledStep, Mode
+from microalign.engine.compiled import (
+    Compiled,
+    CompiledDevice,
+    CompiledRepeat,
+    CompiledStep,
+    CompiledWatch,
+    Mode,
+)
 from microalign.engine.diagnostics import Diagnostics
 from microalign.engine.located_errors import model_keys, report_validation, validate_strict
-from microalign.engine.recipe import DeviceSpec, Recipe, RepeatItem, Step
+from microalign.engine.protocols import Camera, FocusStage, Manipulator, Platform, Warnings
+from microalign.engine.recipe import DeviceSpec, Recipe, RepeatItem, Step, Watch
 from microalign.engine.registry import DeviceType, Registry, device_refs
 from microalign.engine.salvage import Item, Placeholder, fields_of, model_at, salvage
 from microalign.engine.schema_types import SchemaNode, fits, type_of_value
@@ -66,6 +74,8 @@ class _Checker:
         self.loops: list[str] = []
         """Ids of the repeat blocks enclosing the step being checked."""
         self.broken_devices: set[str] = set()
+        self.skippable: dict[str, Path_] = {}
+        """Steps with ``on_error: skip``: nothing after them may use their outputs."""
 
     # ---------------------------------------------------------------- helpers
     def err(self, path: Path_, message: str, *, key: bool = False, offset: int = 0) -> None:
@@ -150,6 +160,13 @@ class _Checker:
             else:
                 msg = f"no step {head!r}{_suggest(str(head), sorted(self.all_ids))}"
             raise expr.ExprError(msg, ref.offset)
+        if head in self.skippable:
+            line = self.src.where((*self.skippable[head], "on_error")).line
+            raise expr.ExprError(
+                f"step {head!r} has on_error: skip (line {line}): it may end without outputs, "
+                "so nothing after it can use them",
+                ref.offset,
+            )
         node = scope[head]
         walked = str(head)
         for part in ref.path[1:]:
@@ -368,6 +385,8 @@ class _Checker:
             compiled = self.step(item, p, scope, specs)
             if compiled is not None:
                 out.append(compiled)
+            if item.on_error == "skip":
+                self.skippable[item.id] = p
             kind = self.reg.steps.get(item.use)
             scope[item.id] = SchemaNode(_json_schema(kind.outputs, "serialization")) if kind else UNKNOWN
         return tuple(out)
@@ -416,7 +435,62 @@ class _Checker:
             for mode in modes or ["real"]:
                 self.check_device_ref(target, ref.kind, (*base, fname), specs, mode, f"step {item.id!r}")
         static = model if model is not None and not dynamic else None
-        return CompiledStep(item.id, kind, tree, static, when, item.timeout_s, p)
+        return CompiledStep(item.id, kind, tree, static, when, item.timeout_s, p, item.retry, item.on_error)
+
+    # ---------------------------------------------------------------- watch
+    def watch(self, entries: list[Watch], specs: dict[str, DeviceSpec]) -> tuple[CompiledWatch, ...]:
+        out: list[CompiledWatch] = []
+        names: dict[str, int] = {}
+        for i, w in enumerate(entries):
+            path: Path_ = ("watch", i)
+            kind = "flags" if w.flags is not None else "frames" if w.frames else "inside"
+            name = w.id or f"{w.device}.{kind}"
+            if name in names:
+                self.err(
+                    path,
+                    f"watch {name!r} is given twice (first as watch entry {names[name] + 1}); give it an id",
+                )
+                continue
+            names[name] = i
+            spec = specs.get(w.device)
+            if spec is None:
+                self.err(
+                    (*path, "device"),
+                    f"watch {name!r}: no device named {w.device!r}{_suggest(w.device, sorted(specs))}",
+                )
+                continue
+            uses = [u for u in (spec.use, spec.fake.use if spec.fake else None) if u]
+            for use in uses:
+                dtype = self.reg.devices.get(use)
+                if dtype is not None:
+                    self.check_watched(name, w, kind, use, dtype, path)
+            out.append(CompiledWatch(name, w, path))
+        return tuple(out)
+
+    def check_watched(self, name: str, w: Watch, kind: str, use: str, dtype: DeviceType, path: Path_) -> None:
+        who = f"watch {name!r}: device {w.device!r} ({use})"
+        if kind == "flags" and not dtype.provides(Warnings):
+            self.err((*path, "flags"), f"{who} reports no warning flags (it has no warning_flags())")
+        elif kind == "frames" and not dtype.provides(Camera):
+            self.err((*path, "frames"), f"{who} is not a camera")
+        elif kind == "inside":
+            axes = next(
+                (
+                    n
+                    for proto, n in ((Manipulator, 3), (Platform, 2), (FocusStage, 1))
+                    if dtype.provides(proto)
+                ),
+                0,
+            )
+            given = len(w.inside or ())
+            if not axes:
+                self.err((*path, "inside"), f"{who} has no position to watch")
+            elif given != axes:
+                what = {3: "x, y and z", 2: "theta_x and theta_y", 1: "its one axis"}[axes]
+                self.err(
+                    (*path, "inside"),
+                    f"{who} has {axes} axes: give {axes} [low, high] ranges ({what}), not {given}",
+                )
 
     def collect_ids(self, items: list[Item], path: Path_) -> None:
         for i, item in enumerate(items):
@@ -496,6 +570,7 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
     out_templates: list[tuple[Path_, expr.Template]] = []
     outputs = {k: c.compile_tree(v, ("outputs", k), out_templates) for k, v in recipe.outputs.items()}
     c.check_templates(out_templates, scope, None)
+    watch = c.watch(list(recipe.watch), recipe.devices)
     calibration = None
     if recipe.calibration is not None:
         try:
@@ -510,4 +585,4 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
                 f"calibration file {recipe.calibration!r} not found (looked at {calibration})",
             )
     c.diag.raise_if_any()
-    return Compiled(recipe, src, steps, devices, outputs, calibration, c.ids)
+    return Compiled(recipe, src, steps, devices, outputs, calibration, c.ids, watch)

@@ -99,6 +99,12 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--no-frames", action="store_true", help="do not keep the grabbed frames in frames/ (PNG, lossless)"
     )
+    r.add_argument(
+        "-y",
+        "--yes",
+        action="store_true",
+        help="answer yes to every confirm step (needed without a terminal)",
+    )
 
     v = sub.add_parser("validate", help="check recipes without opening any device")
     v.add_argument("recipes", type=Path, nargs="+", help="recipe files")
@@ -192,6 +198,30 @@ def _parser() -> argparse.ArgumentParser:
         help="multiply the time emulated moves take (default 1; 0: moves end at once)",
     )
     em.add_argument("--json", action="store_true", help="print the ports as one JSON object")
+    ct = sub.add_parser(
+        "ctl",
+        help="pause, resume, abort or ask the status of a running run",
+        description="Control a running run from another terminal, through its control socket "
+        "(RUN_DIR/control.sock, owner only). pause holds the run at its next safe point (between "
+        "steps, or at the next frame of a long step) and waits until it holds.",
+    )
+    ct.add_argument("run", help="the run's folder, or its run id (or a prefix of one) under --logs")
+    ct.add_argument("action", choices=("pause", "resume", "abort", "status"), help="what to do")
+    ct.add_argument(
+        "--logs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="where run records are (default: $MICROALIGN_LOGS or ./logs)",
+    )
+    ct.add_argument(
+        "--wait",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="pause: how long to wait for the run to hold (default 60 s)",
+    )
+    ct.add_argument("--json", action="store_true", help="print the run's answer as JSON")
     nw = sub.add_parser(
         "new", help="write a commented starting file", description="Write a commented file to start from."
     )
@@ -281,10 +311,11 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from microalign.engine.console import Console, print_result
+    from microalign.engine.control import RunControl, Terminal
     from microalign.engine.load import load_recipe
     from microalign.engine.observe import Observers
     from microalign.engine.run import RecordingOptions
-    from microalign.engine.runner import Runner
+    from microalign.engine.runner import Runner, refuse_unanswerable
 
     plugins = _plugins(args.plugin)
     resume = None
@@ -303,7 +334,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         plugins.pm.hook.microalign_check_calibration(path=compiled.calibration)
     if args.plan and not args.emulate:
         args.dry_run = True
-    limits = _preflight(args, compiled, plugins, recipe_dir) if resume is None else {}
+    dry_run = args.dry_run or args.emulate
+    control = RunControl(
+        pause_on_sigint=True,
+        terminal=Terminal() if Terminal.attached() else None,
+        assume_yes=args.yes,
+        serve=True,
+    )
+    refuse_unanswerable(compiled, dry_run, control)  # before the pre-flight opens anything
+    report = _preflight(args, compiled, plugins, recipe_dir) if resume is None else None
     logs = args.logs or Path(os.environ.get("MICROALIGN_LOGS", "logs"))
     console = None
     if not args.json:
@@ -315,13 +354,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     runner = Runner(
         compiled,
         Observers(plugins.pm),
-        dry_run=args.dry_run or args.emulate,
+        dry_run=dry_run,
         emulate=args.emulate,
         logs_dir=logs,
         recording=recording,
         recipe_dir=recipe_dir,
         resume=resume,
-        limits=limits,
+        limits=report.limits if report is not None else {},
+        control=control,
+        plan_ahead=(report.plan, report.asked) if report is not None else None,
     )
     result = runner.run()
     s = result.summary
@@ -338,21 +379,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     return {"succeeded": EXIT_OK, "aborted": EXIT_ABORTED}.get(result.status, EXIT_FAILED)
 
 
-def _preflight(args: argparse.Namespace, compiled: Any, plugins: Any, recipe_dir: Path) -> dict[str, Any]:
+def _preflight(args: argparse.Namespace, compiled: Any, plugins: Any, recipe_dir: Path) -> Any:
     """A real run's pre-flight (see engine/preflight.py): refuse the run on a violation; return
-    the real devices' limits, which the real run checks on every move too."""
+    the report (None when there is none): the real devices' limits, which the real run checks
+    on every move too, and the plan that ``confirm`` steps show."""
     from microalign.engine.errors import MicroalignError
     from microalign.engine.preflight import needs_preflight, preflight
 
     if args.dry_run or args.emulate or args.no_preflight or not needs_preflight(compiled):
-        return {}
+        return None
     missing = [n for n, s in compiled.recipe.devices.items() if s.use and n not in compiled.devices["fake"]]
     if missing:
         print(
             "warning: pre-flight skipped: device(s) " + ", ".join(map(repr, missing)) + " have no 'fake:'",
             file=sys.stderr,
         )
-        return {}
+        return None
     report = preflight(compiled, plugins, recipe_dir)
     if report.violation:
         raise MicroalignError(
@@ -371,7 +413,7 @@ def _preflight(args: argparse.Namespace, compiled: Any, plugins: Any, recipe_dir
             f"pre-flight: {len(report.plan)} moves on the simulated bench within the real devices' limits",
             file=sys.stderr,
         )
-    return report.limits
+    return report
 
 
 class UsageError(Exception):
@@ -585,6 +627,50 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_ctl(args: argparse.Namespace) -> int:
+    from microalign.engine.ctl import request
+    from microalign.engine.runs import resolve_run
+
+    run_dir = resolve_run(args.run, _logs(args))
+    reply = request(run_dir, args.action)
+    if reply.get("ok") and args.action == "pause" and reply.get("state") == "pausing":
+        deadline = time.monotonic() + args.wait
+        while reply.get("state") == "pausing" and time.monotonic() < deadline:
+            time.sleep(0.1)
+            reply = request(run_dir, "status")
+    if args.json:
+        print(json.dumps(reply))
+    elif not reply.get("ok"):
+        print(f"error: {run_dir}: {reply.get('error')}", file=sys.stderr)
+    else:
+        print(_ctl_line(args.action, reply))
+    if not reply.get("ok"):
+        return EXIT_FAILED
+    if args.action == "pause" and reply.get("state") != "paused":
+        if not args.json:
+            print(
+                f"error: the run did not reach a safe point within {args.wait:g} s (it will pause there)",
+                file=sys.stderr,
+            )
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def _ctl_line(action: str, reply: dict[str, Any]) -> str:
+    state = reply.get("state")
+    where = f" {reply['paused_at']}" if state == "paused" and reply.get("paused_at") else ""
+    step = f" (step {reply['step']!r}, seq {reply['seq']})" if reply.get("step") and not where else ""
+    control = reply.get("control") or {}
+    tallies = (
+        f"; {control.get('pauses', 0)} pause(s) {control.get('paused_s', 0):.1f} s, "
+        f"{control.get('retries', 0)} retry(ies), {control.get('suspensions', 0)} suspension(s)"
+    )
+    head = {"pause": "paused", "resume": "resumed", "abort": "aborting"}.get(action, str(state))
+    if action == "status":
+        head = str(state)
+    return f"{reply.get('run_id', '')}: {head}{where}{step}{tallies if action == 'status' else ''}"
+
+
 def _hung_up(served: Any) -> bool:
     """Whether an emulator has closed its port (a ``hangup`` fault): then there is no more to serve."""
     event = getattr(served, "hung_up", None)
@@ -659,6 +745,7 @@ COMMANDS = {
     "plugins": cmd_plugins,
     "schema": cmd_schema,
     "replay": cmd_replay,
+    "ctl": cmd_ctl,
     "analyze": cmd_analyze,
     "new": cmd_new,
 }

@@ -10,11 +10,11 @@ from typing import Any
 from pydantic import BaseModel
 
 from microalign.engine import expr
-from microalign.engine.recipe import Recipe
+from microalign.engine.recipe import Recipe, Retry, Watch
 from microalign.engine.registry import DeviceType, StepType
 from microalign.engine.source import Located, Path_
 
-__all__ = ["Compiled", "CompiledDevice", "CompiledRepeat", "CompiledStep", "Mode"]
+__all__ = ["Compiled", "CompiledDevice", "CompiledRepeat", "CompiledStep", "CompiledWatch", "Mode"]
 
 Mode = str
 """``"real"`` (the devices' ``use``) or ``"fake"`` (what ``--dry-run`` opens)."""
@@ -30,6 +30,17 @@ class CompiledStep:
     """The validated params when ``with:`` holds no reference (validated once)."""
     when: expr.Template | bool | None
     timeout_s: float | None
+    path: Path_
+    retry: Retry | None = None
+    on_error: str = "fail"
+
+
+@dataclass(frozen=True)
+class CompiledWatch:
+    """A checked ``watch:`` entry: its name (the id, or ``DEVICE.KIND``) and where it is."""
+
+    name: str
+    spec: Watch
     path: Path_
 
 
@@ -62,3 +73,4 @@ class Compiled:
     calibration: Path | None
     ids: dict[str, str] = field(default_factory=dict)
     """Step id -> step type (``"repeat"`` for loops)."""
+    watch: tuple[CompiledWatch, ...] = ()

@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from typing import IO, Any
 
 from microalign.engine.hookspecs import hookimpl
-from microalign.engine.run import RunInfo, StepInfo, StepResult
+from microalign.engine.run import ControlEvent, RunInfo, StepInfo, StepResult
 
 __all__ = ["Console", "format_value", "print_result"]
 
@@ -53,6 +53,20 @@ class Console:
         clear = "\x1b[2K" if self.tty else ""
         print(clear + line, file=self.out, flush=True)
 
+    @hookimpl
+    def microalign_control_event(self, event: ControlEvent) -> None:
+        mark = {
+            "paused": "PAUSED",
+            "resumed": "resumed",
+            "step_retry": "RETRY",
+            "suspended": "SUSPEND",
+            "suspension_cleared": "cleared",
+            "step_error_skipped": "SKIP",
+            "declined": "NO",
+        }.get(event.event, "note")
+        clear = "\x1b[2K" if self.tty else ""
+        print(f"{clear}  {mark:<7} {event.message}", file=self.out, flush=True)
+
 
 def print_result(summary: Mapping[str, Any], out: IO[str]) -> None:
     """The end of a run for people: the recipe's outputs, the status and where the record is."""
@@ -62,6 +76,19 @@ def print_result(summary: Mapping[str, Any], out: IO[str]) -> None:
         print("\nresult:", file=out)
         for key, value in outputs.items():
             print(f"  {key:<{width}}  {format_value(value)}", file=out)
+    control = summary.get("control") or {}
+    held = [
+        f"{n} {what}"
+        for n, what in (
+            (control.get("pauses"), f"pause(s), {control.get('paused_s', 0):.1f} s"),
+            (control.get("retries"), "retry(ies)"),
+            (control.get("suspensions"), f"suspension(s), {control.get('suspended_s', 0):.1f} s"),
+            (len(control.get("skipped_on_error") or []), "failed step(s) skipped (on_error: skip)"),
+        )
+        if n
+    ]
+    if held:
+        print("\ncontrol: " + "; ".join(held), file=out)
     error = summary.get("error")
     print(f"\n{summary['status']}" + (f": {error['message']}" if error else ""), file=out)
     print(f"record: {summary['run_dir']}", file=out, flush=True)

@@ -32,7 +32,7 @@ from microalign.engine.values import (
     Vector3D,
 )
 
-__all__ = ["DeviceContext", "EmulationContext", "EmulatorOptions", "StepContext", "StepLogger"]
+__all__ = ["Answer", "DeviceContext", "EmulationContext", "EmulatorOptions", "StepContext", "StepLogger"]
 
 T = TypeVar("T")
 
@@ -48,6 +48,15 @@ def _lookup(devices: Mapping[str, object], name: str, kind: type[T], who: str) -
             f"{who}: device {name!r} ({type(dev).__name__}) does not provide {kind.__name__}"
         )
     return dev
+
+
+@dataclass(frozen=True)
+class Answer:
+    """The operator's answer to a step's question."""
+
+    yes: bool
+    by: str
+    """Who answered: ``terminal``, ``--yes`` or ``dry run``."""
 
 
 class StepLogger:
@@ -158,6 +167,10 @@ class StepContext:
         run_dir: Path | None = None,
         on_grab: Callable[[str, Frame], None] | None = None,
         on_move: Callable[[str, str, Any], None] | None = None,
+        *,
+        checkpoint: Callable[[], None] | None = None,
+        ask: Callable[[str, list[str]], Answer] | None = None,
+        upcoming: Callable[[], list[dict[str, Any]] | None] | None = None,
     ) -> None:
         self.step = step
         self.run_dir = run_dir
@@ -171,6 +184,9 @@ class StepContext:
         self._cancelled = cancelled
         self._on_grab = on_grab
         self._on_move = on_move
+        self._checkpoint = checkpoint
+        self._ask = ask
+        self._upcoming = upcoming
 
     def device(self, name: str, kind: type[T]) -> T:
         """The device ``name``, checked to provide ``kind`` (a Protocol of engine.protocols)."""
@@ -194,11 +210,27 @@ class StepContext:
         return found
 
     def check_cancelled(self) -> None:
-        """Raise :class:`RunAborted` or :class:`StepTimeout` if the step must stop now."""
+        """A safe point: hold here while the run is paused; raise :class:`RunAborted` or
+        :class:`StepTimeout` if the step must stop now (a ``watch:`` condition that trips here
+        unwinds the step, to run it again once the condition clears)."""
+        if self._checkpoint is not None:
+            self._checkpoint()
         if self._cancelled():
             raise RunAborted(f"step {self.step.id!r}: run aborted")
         if self._deadline is not None and self.clock.monotonic() > self._deadline:
             raise StepTimeout(f"step {self.step.id!r}: timeout passed")
+
+    def ask(self, question: str, details: list[str] | None = None) -> Answer:
+        """The operator's yes or no to ``question`` (``details``: lines shown first). A dry run
+        and ``--yes`` answer yes; a step that asks must be declared ``asks_operator=True``."""
+        if self._ask is None:
+            raise MicroalignError(f"step {self.step.id!r}: there is no operator to ask here")
+        return self._ask(question, list(details or []))
+
+    def upcoming_moves(self) -> list[dict[str, Any]] | None:
+        """The moves the pre-flight saw the steps after this one command, up to the next step
+        that asks (``step``, ``device``, ``command``, ``target``); None without a pre-flight."""
+        return None if self._upcoming is None else self._upcoming()
 
 
 class _RecordedCamera:

@@ -24,7 +24,7 @@ import pluggy
 if TYPE_CHECKING:
     from microalign.engine.context import EmulatorOptions
     from microalign.engine.registry import DeviceType, StepType
-    from microalign.engine.run import RunInfo, StepInfo, StepResult
+    from microalign.engine.run import ControlEvent, RunInfo, StepInfo, StepResult
     from microalign.engine.values import GrabbedFrame, LoggedValue
 
 hookspec = pluggy.HookspecMarker("microalign")
@@ -88,6 +88,12 @@ def microalign_frame_grabbed(run: RunInfo, step: StepInfo, frame: GrabbedFrame) 
 @hookspec
 def microalign_step_finished(run: RunInfo, step: StepInfo, result: StepResult) -> None:
     """A step execution ended (ok, failed, skipped, aborted or timed out)."""
+
+
+@hookspec
+def microalign_control_event(run: RunInfo, event: ControlEvent) -> None:
+    """The run was paused or resumed, a step retried or its error skipped, the run suspended
+    by a ``watch:`` condition or resumed after it, or the operator answered a ``confirm``."""
 
 
 @hookspec

@@ -12,7 +12,7 @@ from typing import Any
 
 import pluggy
 
-from microalign.engine.run import RunInfo, StepInfo, StepResult
+from microalign.engine.run import ControlEvent, RunInfo, StepInfo, StepResult
 from microalign.engine.values import GrabbedFrame, LoggedValue
 
 __all__ = ["Observers"]
@@ -23,6 +23,7 @@ _HOOKS = (
     "microalign_value_logged",
     "microalign_frame_grabbed",
     "microalign_step_finished",
+    "microalign_control_event",
     "microalign_run_finished",
 )
 Impl = tuple[str, Callable[..., Any], tuple[str, ...]]
@@ -74,6 +75,9 @@ class Observers:
 
     def step_finished(self, run: RunInfo, step: StepInfo, result: StepResult) -> None:
         self._call("microalign_step_finished", {"run": run, "step": step, "result": result})
+
+    def control_event(self, run: RunInfo, event: ControlEvent) -> None:
+        self._call("microalign_control_event", {"run": run, "event": event})
 
     def run_finished(self, run: RunInfo, summary: Mapping[str, Any]) -> None:
         self._call("microalign_run_finished", {"run": run, "summary": summary})

@@ -44,6 +44,9 @@ class Preflight:
     notes: list[str] = field(default_factory=list)
     """Devices whose limits could not be known before opening."""
     limits: dict[str, Any] = field(default_factory=dict)
+    asked: list[int] = field(default_factory=list)
+    """Where the steps that ask the operator ran (their seqs): ``confirm`` shows the moves
+    between one and the next."""
 
 
 def _moving(kind: Any) -> bool:
@@ -91,6 +94,7 @@ def preflight(compiled: Compiled, plugins: Plugins, recipe_dir: Path) -> Preflig
         )
         result = runner.run()
     report.plan = runner.plan
+    report.asked = runner.asked
     error = result.summary.get("error") or {}
     if result.status != "succeeded":
         if error.get("kind") == "LimitError":

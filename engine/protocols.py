@@ -27,6 +27,7 @@ __all__ = [
     "Manipulator",
     "Platform",
     "Stacking",
+    "Warnings",
 ]
 
 Vec3 = tuple[float, float, float]
@@ -135,6 +136,17 @@ class Platform(Device, Protocol):
 
     def stacking(self) -> Stacking:
         """How the two rotations compose (see :data:`Stacking`)."""
+        ...
+
+
+@runtime_checkable
+class Warnings(Protocol):
+    """A device that reports warning flags (a Zaber axis: ``FS`` stalled, ``WR`` not homed; a
+    simulated device with a fault knob). A recipe's ``watch:`` block can suspend the run while
+    one is set."""
+
+    def warning_flags(self) -> tuple[str, ...]:
+        """The flags set now, e.g. ``("FS",)``; ``()`` when none."""
         ...
 
 

@@ -54,6 +54,9 @@ class StepType:
     run: Callable[[StepContext, Any], BaseModel]
     description: str
     plugin: str = ""
+    asks_operator: bool = False
+    """The step waits for an operator's answer (``confirm``): a real run without a terminal
+    and without ``--yes`` is refused before any device opens."""
 
 
 @dataclass(frozen=True)
@@ -99,12 +102,13 @@ def _first_line(obj: object) -> str:
 
 
 def step(
-    name: str, *, params: type[BaseModel], outputs: type[BaseModel]
+    name: str, *, params: type[BaseModel], outputs: type[BaseModel], asks_operator: bool = False
 ) -> Callable[[Callable[..., Any]], StepType]:
-    """Declare a step type; the decorated function's docstring is its description."""
+    """Declare a step type; the decorated function's docstring is its description.
+    ``asks_operator=True`` marks a step that waits for the operator (see ``StepContext.ask``)."""
 
     def wrap(fn: Callable[..., Any]) -> StepType:
-        return StepType(name, params, outputs, fn, _first_line(fn), fn.__module__)
+        return StepType(name, params, outputs, fn, _first_line(fn), fn.__module__, asks_operator)
 
     return wrap
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-__all__ = ["RecordingOptions", "RunInfo", "RunStatus", "StepInfo", "StepResult", "StepStatus"]
+__all__ = ["ControlEvent", "RecordingOptions", "RunInfo", "RunStatus", "StepInfo", "StepResult", "StepStatus"]
 
 StepStatus = Literal["ok", "failed", "skipped", "aborted", "timeout"]
 RunStatus = Literal["running", "succeeded", "failed", "aborted"]
@@ -73,3 +73,21 @@ class StepResult:
     duration_s: float
     outputs: Mapping[str, Any] = field(default_factory=dict)
     error: str | None = None
+
+
+@dataclass(frozen=True)
+class ControlEvent:
+    """Something the run's control did: a pause, a resume, a retry, a suspension, an answer.
+
+    ``event`` is its name in ``events.jsonl`` (``paused``, ``resumed``, ``step_retry``,
+    ``step_error_skipped``, ``suspended``, ``suspension_cleared``, ``confirmed``, ``declined``).
+    """
+
+    event: str
+    level: str
+    """``info`` or ``warning``."""
+    message: str
+    """A line for people: the console and Rerun's ``/log`` show it."""
+    fields: Mapping[str, Any] = field(default_factory=dict)
+    step: StepInfo | None = None
+    """The step it happened in or before (None before the first)."""

@@ -7,9 +7,10 @@ every device gets ``stop()`` then ``close()``, ``summary.json`` is written, obse
 
 from __future__ import annotations
 
+import sys
 import time
 import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,8 @@ from pydantic import BaseModel, ValidationError
 from microalign.engine import expr
 from microalign.engine.clock import Clock, RealClock
 from microalign.engine.compiled import Compiled, CompiledDevice, CompiledRepeat, CompiledStep
-from microalign.engine.context import DeviceContext, EmulationContext, StepContext, StepLogger
+from microalign.engine.context import Answer, DeviceContext, EmulationContext, StepContext, StepLogger
+from microalign.engine.control import RunControl
 from microalign.engine.diagnostics import Diagnostics, RecipeError
 from microalign.engine.errors import (
     DeviceError,
@@ -36,9 +38,11 @@ from microalign.engine.protocols import Camera, FocusStage, Frame, GroundTruth, 
 from microalign.engine.record import RunRecord, jsonable, new_run_dir
 from microalign.engine.registry import device_refs
 from microalign.engine.resume import Resume
-from microalign.engine.run import RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
+from microalign.engine.run import ControlEvent, RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
 from microalign.engine.signals import abort_on_sigterm, no_interrupts, step_alarm
 from microalign.engine.values import GrabbedFrame, LoggedValue
+from microalign.engine.watch import Suspend, Trip, Watcher
+from microalign.engine.watch import describe as describe_watch
 
 __all__ = ["RunResult", "Runner"]
 
@@ -72,8 +76,19 @@ class Runner:
         emulate: bool = False,
         resume: Resume | None = None,
         limits: Mapping[str, Any] | None = None,
+        control: RunControl | None = None,
+        plan_ahead: tuple[list[dict[str, Any]], list[int]] | None = None,
     ) -> None:
         self.c = compiled
+        self.control = control or RunControl()
+        """Pause, resume, abort and the operator's answers (the CLI's: Ctrl-C pauses)."""
+        self.plan_ahead = plan_ahead
+        """The pre-flight's moves and the seqs of its asking steps: what ``confirm`` shows."""
+        self.asked: list[int] = []
+        """Seqs of the step executions that asked the operator."""
+        self.retried: dict[str, int] = {}
+        self.watcher: Watcher | None = None
+        self.current: StepInfo | None = None
         self.emulate = emulate and dry_run
         """Under a dry run, serial devices use their real drivers on emulators (``--emulate``)."""
         self.resume = resume
@@ -106,6 +121,7 @@ class Runner:
     def run(self) -> RunResult:
         name = self.c.recipe.name
         resume = self.resume
+        refuse_unanswerable(self.c, self.dry_run, self.control)
         if resume is not None:
             run_id, run_dir = resume.run_id, resume.run_dir
         else:
@@ -151,7 +167,8 @@ class Runner:
         status: RunStatus = "failed"
         truth_initial: dict[str, Any] = {}
         started = False
-        with abort_on_sigterm(self.abort):
+        self.wire_control()
+        with abort_on_sigterm(self.abort), self.control.signals():
             try:
                 self.open_devices(specs)
                 truth_initial = self.truth()
@@ -161,14 +178,17 @@ class Runner:
                 self.keep_frames = self.recording.frames and self.obs.wants_frames
                 if self.resume is not None and self.resume.state:
                     self.restore(self.resume.state)
+                if self.c.watch:
+                    self.watcher = Watcher(self.c.watch, self.devices)
                 self.obs.run_started(self.info)
                 started = True
                 self.record.event("run_started")
                 self.run_items(items, ())
                 status = "succeeded"
-            except (KeyboardInterrupt, RunAborted):
+            except (KeyboardInterrupt, RunAborted) as exc:
                 status = "aborted"
-                self.error = self.error or {"kind": "aborted", "message": "run aborted (SIGINT)"}
+                why = str(exc) if isinstance(exc, RunAborted) else "run aborted (Ctrl-C)"
+                self.error = self.error or {"kind": "aborted", "message": why}
             except _StepFailed:
                 status = "failed"
             except MicroalignError as exc:
@@ -182,6 +202,34 @@ class Runner:
     def abort(self) -> None:
         """Ask the running step to stop at its next ``check_cancelled()``."""
         self.aborted = True
+        self.control.abort("SIGTERM")
+
+    def wire_control(self) -> None:
+        """Let the run's control record its events, report the run, and serve ``ctl``."""
+        self.control.notify = self.control_event
+        self.control.hold_state = self.device_state
+        self.control.describe = lambda: {
+            "run_id": self.info.run_id,
+            "recipe": self.c.recipe.name,
+            "run_dir": str(self.info.run_dir),
+            "dry_run": self.dry_run,
+            "step": None if self.current is None else self.current.id,
+            "seq": None if self.current is None else self.current.seq,
+            "steps_executed": self.seq,
+        }
+        self.server = None
+        if self.control.serve:
+            from microalign.engine.ctl import ControlServer
+
+            server = ControlServer(self.info.run_dir, self.control.handle)
+            try:
+                server.start()
+            except MicroalignError as exc:  # the run goes on; only ctl is missing
+                self.record.event("warning", message=f"no control socket: {exc}")
+                print(f"warning: no control socket: {exc}", file=sys.stderr)
+            else:
+                self.server = server
+                self.record.event("control_socket", path=str(server.path))
 
     # ------------------------------------------------------------------ devices
     def open_devices(self, specs: Mapping[str, CompiledDevice]) -> None:
@@ -407,6 +455,41 @@ class Runner:
             self.obs.step_finished(self.info, info, StepResult("skipped", 0.0))
             return
         params = step.static_params if step.static_params is not None else self.params(step)
+        self.current = info
+        self.control.checkpoint(f"before step {step.id!r}", step=step.id, seq=info.seq)
+        trip = self.watcher.tripped() if self.watcher else None
+        if trip is not None:
+            self.suspend(trip, step, info, interrupted=False)
+        attempt = 1
+        while True:
+            t0 = time.perf_counter()
+            try:
+                result = self.attempt(step, info, params, attempt)
+                break
+            except Suspend as s:
+                self.suspend(s.trip, step, info, interrupted=True)
+                continue
+            except BaseException as exc:
+                duration = time.perf_counter() - t0
+                trip = self.watcher.tripped(exc) if self.watcher and isinstance(exc, DeviceError) else None
+                if trip is not None:
+                    self.suspend(trip, step, info, interrupted=True, error=exc)
+                    continue
+                if self.retry_allowed(step, exc, attempt):
+                    self.retry(step, info, exc, attempt)
+                    attempt += 1
+                    continue
+                self.step_failed(step, info, exc, duration)
+                if step.on_error == "skip" and self.error is not None and _skippable(exc):
+                    self.skip_failed(step, info)
+                    return
+                if isinstance(exc, (KeyboardInterrupt, RunAborted)):
+                    raise
+                raise _StepFailed from exc
+        self.step_done(step, info, result, time.perf_counter() - t0)
+
+    def attempt(self, step: CompiledStep, info: StepInfo, params: BaseModel, attempt: int) -> BaseModel:
+        """Run the step once; its outputs, or the exception it raised."""
         deadline = self.clock.monotonic() + step.timeout_s if step.timeout_s else None
         ctx = StepContext(
             info,
@@ -416,31 +499,37 @@ class Runner:
             self.recipe_dir,
             self.c.calibration,
             deadline,
-            lambda: self.aborted,
+            lambda: self.aborted or self.control.aborting,
             self.info.run_dir,
             (lambda camera, frame: self.frame_grabbed(info, camera, frame)) if self.keep_frames else None,
             lambda device, command, target: self.moved(info, device, command, target),
+            checkpoint=lambda: self.safe_point(info),
+            ask=lambda question, details: self.ask(info, question, details),
+            upcoming=lambda: self.upcoming(info),
         )
+        extra = {"attempt": attempt} if attempt > 1 else {}
         self.record.event(
-            "step_started", step=step.id, use=step.kind.name, seq=info.seq, iteration=list(iteration)
+            "step_started",
+            step=step.id,
+            use=step.kind.name,
+            seq=info.seq,
+            iteration=list(info.iteration),
+            **extra,
         )
         self.obs.step_started(self.info, info)
-        t0 = time.perf_counter()
-        try:
-            if step.timeout_s:
-                with step_alarm(step.timeout_s, step.id):
-                    result = step.kind.run(ctx, params)
-            else:
+        if step.timeout_s:
+            with step_alarm(step.timeout_s, step.id):
                 result = step.kind.run(ctx, params)
-            if not isinstance(result, step.kind.outputs):
-                raise PluginError(
-                    f"step type {step.kind.name!r} ({step.kind.plugin}) returned "
-                    f"{type(result).__name__}, not its Outputs model {step.kind.outputs.__name__}"
-                )
-        except BaseException as exc:
-            self.step_failed(step, info, exc, time.perf_counter() - t0)
-            raise
-        duration = time.perf_counter() - t0
+        else:
+            result = step.kind.run(ctx, params)
+        if not isinstance(result, step.kind.outputs):
+            raise PluginError(
+                f"step type {step.kind.name!r} ({step.kind.plugin}) returned "
+                f"{type(result).__name__}, not its Outputs model {step.kind.outputs.__name__}"
+            )
+        return result
+
+    def step_done(self, step: CompiledStep, info: StepInfo, result: BaseModel, duration: float) -> None:
         outputs = result.model_dump()
         self.outputs[step.id] = outputs
         self.step_status[step.id] = "ok"
@@ -456,9 +545,14 @@ class Runner:
         self.obs.step_finished(self.info, info, StepResult("ok", duration, outputs))
 
     def step_failed(self, step: CompiledStep, info: StepInfo, exc: BaseException, duration: float) -> None:
+        """Record a step's failure (the run's error is the step's)."""
         status = "failed"
         if isinstance(exc, (KeyboardInterrupt, RunAborted)):
-            status, message = "aborted", f"step {step.id!r} interrupted: run aborted"
+            why = str(exc) if isinstance(exc, RunAborted) and str(exc) else "run aborted"
+            status, message = (
+                "aborted",
+                f"step {step.id!r} interrupted: {why.removeprefix(f'step {step.id!r}: ')}",
+            )
         elif isinstance(exc, StepTimeout):
             status, message = "timeout", f"step {step.id!r} ran over its timeout_s={step.timeout_s}"
         elif isinstance(exc, (DeviceError, MeasurementError, RecipeError, MicroalignError)):
@@ -483,9 +577,167 @@ class Runner:
             traceback=tb,
         )
         self.obs.step_finished(self.info, info, StepResult(status, duration, {}, message))  # type: ignore[arg-type]
-        if isinstance(exc, (KeyboardInterrupt, RunAborted)):
+
+    # ------------------------------------------------------------------ failure policy
+    def retry_allowed(self, step: CompiledStep, exc: BaseException, attempt: int) -> bool:
+        retry = step.retry
+        if retry is None or attempt > retry.max:
+            return False
+        kind = _error_kind(exc)
+        return kind is not None and kind in retry.on
+
+    def retry(self, step: CompiledStep, info: StepInfo, exc: BaseException, attempt: int) -> None:
+        retry = step.retry
+        if retry is None:
             return
-        raise _StepFailed from exc
+        self.control.stats.retries += 1
+        self.retried[step.id] = self.retried.get(step.id, 0) + 1
+        self.control_event(
+            "step_retry",
+            "warning",
+            f"step {step.id!r} failed ({_error_kind(exc)}: {exc}); retry {attempt} of {retry.max} "
+            f"in {retry.delay_s:g} s",
+            {
+                "step": step.id,
+                "seq": info.seq,
+                "attempt": attempt + 1,
+                "of": retry.max + 1,
+                "kind": _error_kind(exc),
+                "error": str(exc),
+                "delay_s": retry.delay_s,
+            },
+        )
+        self.control.wait(retry.delay_s, f"before retrying step {step.id!r}")
+
+    def skip_failed(self, step: CompiledStep, info: StepInfo) -> None:
+        """``on_error: skip``: the failure is recorded and the run goes on without the outputs."""
+        error = self.error or {}
+        self.error = None
+        self.step_status[step.id] = "failed (on_error: skip)"
+        self.outputs.pop(step.id, None)
+        self.control.stats.skipped_on_error.append(
+            {"step": step.id, "seq": info.seq, "error": error.get("message")}
+        )
+        self.control_event(
+            "step_error_skipped",
+            "warning",
+            f"step {step.id!r} failed and is skipped (on_error: skip); the run goes on",
+            {"step": step.id, "seq": info.seq, "error": error.get("message")},
+        )
+
+    # ------------------------------------------------------------------ run control
+    def safe_point(self, info: StepInfo) -> None:
+        """Inside a step (``check_cancelled()``): hold while paused; suspend on a watch."""
+        self.control.checkpoint(f"in step {info.id!r}", step=info.id, seq=info.seq)
+        if self.watcher:
+            trip = self.watcher.tripped()
+            if trip is not None:
+                raise Suspend(trip)
+
+    def suspend(
+        self,
+        trip: Trip,
+        step: CompiledStep,
+        info: StepInfo,
+        *,
+        interrupted: bool,
+        error: BaseException | None = None,
+    ) -> None:
+        """A watch tripped: stop motion, wait until it clears, then (re)run the step; fail the
+        run if it does not clear within its timeout or trips too often."""
+        w, watcher = trip.watch, self.watcher
+        if watcher is None:
+            return
+        stats = self.control.stats
+        stats.suspensions += 1
+        count = watcher.trips[w.name] = watcher.trips.get(w.name, 0) + 1
+        stopped = self.stop_motion()
+        what = f"in step {step.id!r}" if interrupted else f"before step {step.id!r}"
+        fields = {
+            **describe_watch(w),
+            "step": step.id,
+            "seq": info.seq,
+            "reason": trip.reason,
+            "interrupted": interrupted,
+            "trip": count,
+            "stopped": stopped,
+        }
+        if error is not None:
+            fields["error"] = str(error)
+        self.control_event(
+            "suspended",
+            "warning",
+            f"suspended {what}: watch {w.name!r}: {trip.reason}; motion stopped; waiting for it to "
+            f"clear (timeout {w.spec.timeout_s:g} s)",
+            fields,
+        )
+        t0 = time.monotonic()
+        try:
+            if count > w.spec.max_trips:
+                raise MicroalignError(
+                    f"watch {w.name!r} tripped {count} times, more than its max_trips={w.spec.max_trips}: {trip.reason}"
+                )
+            while not watcher.cleared(trip):
+                if time.monotonic() - t0 > w.spec.timeout_s:
+                    raise MicroalignError(
+                        f"watch {w.name!r} still tripped after its timeout_s={w.spec.timeout_s:g}: "
+                        f"{watcher.holds(w) or trip.reason}"
+                    )
+                self.control.wait(w.spec.poll_s, f"suspended {what}")
+        except (MicroalignError, KeyboardInterrupt) as exc:
+            stats.suspended_s += time.monotonic() - t0
+            self.step_failed(step, info, exc, time.monotonic() - t0)
+            if isinstance(exc, (KeyboardInterrupt, RunAborted)):
+                raise
+            raise _StepFailed from exc
+        held = time.monotonic() - t0
+        stats.suspended_s += held
+        again = "running it again" if interrupted else "starting it"
+        self.control_event(
+            "suspension_cleared",
+            "info",
+            f"watch {w.name!r} cleared after {held:.2f} s: {again} (step {step.id!r})",
+            {"watch": w.name, "step": step.id, "seq": info.seq, "suspended_s": held},
+        )
+
+    def stop_motion(self) -> list[str]:
+        """``stop()`` every moving device (a suspension); failures become warnings."""
+        stopped: list[str] = []
+        for name, dev in self.devices.items():
+            if isinstance(dev, (Manipulator, Platform, FocusStage)) and not isinstance(dev, GroundTruth):
+                try:
+                    dev.stop()
+                    stopped.append(name)
+                except Exception as exc:  # a suspension must go on to wait, not fail on this
+                    self.record.event("warning", message=f"{name}.stop(): {type(exc).__name__}: {exc}")
+        return stopped
+
+    def ask(self, info: StepInfo, question: str, details: list[str]) -> Answer:
+        """A step asks the operator (``confirm``); the answer and who gave it are recorded."""
+        self.asked.append(info.seq)
+        yes, by = self.control.ask(question, details, dry_run=self.dry_run)
+        self.control_event(
+            "confirmed" if yes else "declined",
+            "info" if yes else "warning",
+            f"step {info.id!r}: {question} {'yes' if yes else 'no'} ({by})",
+            {"step": info.id, "seq": info.seq, "question": question, "answer": yes, "by": by},
+        )
+        return Answer(yes, by)
+
+    def upcoming(self, info: StepInfo) -> list[dict[str, Any]] | None:
+        """The pre-flight's moves between this step and the next one that asks (None: no plan)."""
+        if self.plan_ahead is None:
+            return None
+        plan, asked = self.plan_ahead
+        here = next((s for s in asked if s >= info.seq), info.seq)
+        end = next((s for s in asked if s > here), None)
+        return [m for m in plan if m["seq"] > here and (end is None or m["seq"] < end)]
+
+    def control_event(self, event: str, level: str, message: str, fields: dict[str, Any]) -> None:
+        """A pause, retry, suspension or answer: in events.jsonl, then to the observers (the
+        console's line, Rerun's /log)."""
+        self.record.event(event, message=message, **fields)
+        self.obs.control_event(self.info, ControlEvent(event, level, message, jsonable(fields), self.current))
 
     def logged(self, info: StepInfo, value: LoggedValue) -> None:
         self.record.event("value", step=info.id, seq=info.seq, kind=type(value).__name__, value=_brief(value))
@@ -539,6 +791,9 @@ class Runner:
         self, status: RunStatus, truth_initial: dict[str, Any], duration: float, started: bool
     ) -> dict[str, Any]:
         problems = self.stop_devices()
+        if self.server is not None:
+            self.server.close()
+            self.server = None
         if problems:
             self.record.event("warning", message="stopping devices: " + "; ".join(problems))
         outputs: dict[str, Any] = {}
@@ -568,6 +823,7 @@ class Runner:
             "steps": self.outputs,
             "error": self.error,
             "device_problems": problems,
+            "control": self.control.stats.as_dict() | {"retried_steps": dict(self.retried)},
         }
         if self.resume is not None:
             before = self.resume.previous
@@ -594,6 +850,44 @@ class Runner:
         self.record.event("run_finished", status=status, error=self.error)
         self.record.close()
         return summary
+
+
+def refuse_unanswerable(compiled: Compiled, dry_run: bool, control: RunControl) -> None:
+    """A real run with a step that asks the operator needs a terminal or ``--yes``: refused
+    before anything opens."""
+    if dry_run or control.assume_yes or control.terminal is not None:
+        return
+    asking = next((s for s in all_steps(compiled.steps) if s.kind.asks_operator), None)
+    if asking is not None:
+        line = compiled.source.where(asking.path).line
+        raise MicroalignError(
+            f"{compiled.source.file}:{line}: step {asking.id!r} ({asking.kind.name}) asks the operator, and "
+            "there is no terminal to answer: run it from a terminal, or give --yes to answer yes "
+            "(no device was opened)"
+        )
+
+
+def all_steps(items: tuple[CompiledStep | CompiledRepeat, ...]) -> Iterator[CompiledStep]:
+    """Every step of a step list, those inside ``repeat`` bodies too, in order."""
+    for item in items:
+        if isinstance(item, CompiledRepeat):
+            yield from all_steps(item.body)
+        else:
+            yield item
+
+
+def _error_kind(exc: BaseException) -> str | None:
+    """How a retry names an error: device_error, measurement_error, or None (not retried)."""
+    if isinstance(exc, DeviceError):
+        return "device_error"
+    if isinstance(exc, MeasurementError):
+        return "measurement_error"
+    return None
+
+
+def _skippable(exc: BaseException) -> bool:
+    """``on_error: skip`` covers failures and timeouts, never an abort."""
+    return not isinstance(exc, (KeyboardInterrupt, RunAborted))
 
 
 def _read_text(path: str) -> str | None:

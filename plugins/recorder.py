@@ -46,7 +46,7 @@ if TYPE_CHECKING:
     from numpy.typing import NDArray
     from rerun import RecordingStream
 
-    from microalign.engine.run import RunInfo, StepInfo, StepResult
+    from microalign.engine.run import ControlEvent, RunInfo, StepInfo, StepResult
 
 RRD_NAME = "run.rrd"
 JPEG_QUALITY = 80  # 4-12x smaller than lossless on microscope frames (measured)
@@ -139,6 +139,18 @@ def microalign_step_finished(run: RunInfo, step: StepInfo, result: StepResult) -
     level = _STATUS_LEVELS.get(result.status, "ERROR")
     _guard(state, step.seq, lambda: state.text(step.seq, line, level))
     _guard(state, step.seq, lambda: state.flush(step.seq))
+
+
+@hookimpl
+def microalign_control_event(run: RunInfo, event: ControlEvent) -> None:
+    """A pause, retry, suspension or answer: a line in ``/log`` (WARN for the ones that hold or
+    repeat work), flushed so that a live viewer shows it while the run waits."""
+    if (state := _RUNS.get(run.run_id)) is None:
+        return
+    seq = event.step.seq if event.step is not None else state.seq
+    level = "WARN" if event.level == "warning" else "INFO"
+    _guard(state, seq, lambda: state.text(seq, f"{event.event}: {event.message}", level))
+    _guard(state, seq, lambda: state.flush(seq))
 
 
 @hookimpl

@@ -589,6 +589,12 @@ class _ZaberDevice:
                     f"ended at {pos} steps, not {target} (tolerance {self._common.tolerance_steps} steps)",
                 )
 
+    def warning_flags(self) -> tuple[str, ...]:
+        """Every warning flag set now on any of the device's axes (``warnings``), in the order
+        the axes reported them, each once; ``()`` when none. A broken link raises."""
+        self._ready("warning_flags()")
+        return tuple(dict.fromkeys(flag for ax in self._axes for flag in ax.warnings()))
+
     def stop(self) -> None:
         """Send ``stop`` to every axis and wait for the replies; never raises (logs)."""
         for ax in self._axes if self._link is not None else []:
@@ -791,5 +797,9 @@ def microalign_register_devices(register: Callable[[Any], None]) -> None:
 
 
 if TYPE_CHECKING:  # mypy proves the drivers satisfy their Protocols structurally
+    from microalign.engine.protocols import Warnings
+
     _focus: type[FocusStage] = ZaberFocusStage
     _platform: type[Platform] = ZaberPlatform
+    _warn_focus: type[Warnings] = ZaberFocusStage
+    _warn_platform: type[Warnings] = ZaberPlatform

@@ -1,4 +1,5 @@
-"""Parameters of the simulated bench (``sim.bench``'s ``with:`` block), checked by pydantic.
+"""Parameters of the simulated bench (``sim.bench``'s ``with:`` block), checked by pydantic, and
+of the sim devices' ``fault:`` knob.
 
 Units are in the names; vectors are in the manipulator frame M and normalised on input (a zero
 vector is refused); ranges are ``(low, high)``. The true calibration defaults to the paper's
@@ -22,12 +23,15 @@ __all__ = [
     "PAPER_SCALES",
     "BenchParams",
     "CameraParams",
+    "FaultParams",
     "HoleParams",
+    "ManipulatorFaultParams",
     "ManipulatorParams",
     "OpticsParams",
     "PlatformParams",
     "SensorParams",
     "SphereParams",
+    "StageFaultParams",
     "TubeParams",
     "nearest_rotation",
 ]
@@ -312,3 +316,35 @@ class BenchParams(_Model):
                     f"platform.initial_deg theta_{axis} = {value} is outside its limits {[lo, hi]}"
                 )
         return self
+
+
+class FaultParams(_Model):
+    """A simulated device fault (the ``fault:`` knob of sim.camera, sim.focus_stage,
+    sim.manipulator and sim.platform): when it trips, how long it lasts, how often."""
+
+    after: int = Field(
+        ge=0,
+        description="Successful commands (grabs, moves) before the fault: it trips on command after + 1, "
+        "and again after as many more once it has cleared.",
+    )
+    lasts_s: float = Field(
+        1.0, gt=0, description="How long the fault lasts from the moment it trips, on the run's clock."
+    )
+    times: int = Field(1, ge=1, description="How many times the fault trips in all.")
+
+
+class StageFaultParams(FaultParams):
+    """A simulated stall of a focus stage or platform: moves are refused while it lasts."""
+
+    flag: str = Field(
+        "FS", pattern=r"^[A-Z]{2}$", description="The warning flag reported while the stage is stalled."
+    )
+
+
+class ManipulatorFaultParams(FaultParams):
+    """A simulated knock of the manipulator: the reading is off the true tip while it lasts."""
+
+    offset_um: Vec3 = Field(
+        description="Added to the reading (M, um) from the move the fault trips on (which completes) "
+        "until it clears; the tip itself, as the cameras see it, does not move."
+    )

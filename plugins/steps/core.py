@@ -1,4 +1,5 @@
-"""General-purpose steps every recipe can use: ``message``, ``wait``, ``grab`` and ``move``."""
+"""General-purpose steps every recipe can use: ``message``, ``wait``, ``grab``, ``move`` and
+``confirm``."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from microalign.engine import DeviceRef, LimitError, StepContext, hookimpl, step
+from microalign.engine import DeviceRef, LimitError, RunAborted, StepContext, hookimpl, step
 from microalign.engine.protocols import Camera, Manipulator
 
 Vec3 = tuple[float, float, float]
@@ -133,9 +134,57 @@ def move(ctx: StepContext, params: MoveParams) -> MoveOutputs:
     return MoveOutputs(position_um=end, moved_um=moved)
 
 
+class ConfirmParams(_Model):
+    message: str = Field(
+        min_length=1, description="What the operator is asked to check, e.g. 'tube clear of the sphere?'."
+    )
+    show_moves: bool = Field(
+        True, description="Also show the moves the next steps will make (from the pre-flight plan)."
+    )
+    max_moves: int = Field(20, ge=0, le=10_000, description="Show at most this many moves (then a count).")
+
+
+class ConfirmOutputs(_Model):
+    answered_by: str = Field(description="Who said yes: terminal, --yes or dry run.")
+    moves_shown: int = Field(description="How many of the coming moves were shown.")
+
+
+@step("confirm", params=ConfirmParams, outputs=ConfirmOutputs, asks_operator=True)
+def confirm(ctx: StepContext, params: ConfirmParams) -> ConfirmOutputs:
+    """Ask the operator to confirm before the run goes on, showing the moves to come; no aborts
+    the run. A dry run and --yes answer yes; a real run with no terminal and no --yes is refused
+    before any device opens."""
+    lines = [f"confirm: {params.message}"]
+    moves = ctx.upcoming_moves() if params.show_moves else []
+    if moves is None:
+        lines.append("  (no pre-flight plan to show the moves from)")
+        moves = []
+    elif params.show_moves:
+        lines.append(f"  the next steps will make {len(moves)} move{'s' if len(moves) != 1 else ''}:")
+        for m in moves[: params.max_moves]:
+            lines.append(f"    {m['step']:<20} {m['device']:<12} {m['command']:<10} {_target(m['target'])}")
+        if len(moves) > params.max_moves:
+            lines.append(f"    ... and {len(moves) - params.max_moves} more")
+    for line in lines:
+        ctx.log.text(line)
+    answer = ctx.ask(params.message, lines)
+    if not answer.yes:
+        raise RunAborted(
+            f"step {ctx.step.id!r}: the operator answered no ({answer.by}) to {params.message!r}"
+        )
+    return ConfirmOutputs(answered_by=answer.by, moves_shown=min(len(moves), params.max_moves))
+
+
+def _target(value: object) -> str:
+    if isinstance(value, list):
+        return "[" + ", ".join(f"{float(v):.4g}" for v in value) + "]"
+    return f"{float(value):.4g}" if isinstance(value, (int, float)) else str(value)
+
+
 @hookimpl
 def microalign_register_steps(register) -> None:  # type: ignore[no-untyped-def]
     register(message)
     register(wait)
     register(grab)
     register(move)
+    register(confirm)

@@ -21,6 +21,10 @@ Behaviour modelled on the ASCII protocol manual (see PROTOCOLS.md):
 - the reply's flag is the highest-priority warning (F before W before N); a new move clears the
   NI and FS flags of its axis, ``warnings clear`` clears all but WR/WH, a finished ``home``
   clears WR/WH; ``stop`` mid-move leaves the axis where it was (interpolated) with flag NI;
+- a backend that reports warning flags (:class:`~microalign.engine.protocols.Warnings`, e.g. a
+  sim stage with a ``fault:`` knob) adds them to its axes' flags while they are set; a move the
+  backend refuses while it reports a flag (a simulated stall) leaves the axis where it was with
+  that flag (so the driver sees ``FS``), any other refusal sets FE;
 - a command carrying a checksum (``:CC``) is verified; one whose checksum is wrong is dropped
   without a reply [?: the manual's behaviour is not in PROTOCOLS.md]. Replies carry checksums
   when the emulator is built with ``checksums=True`` (as a device with ``comm.checksum 1``).
@@ -43,7 +47,7 @@ from dataclasses import dataclass, field
 
 from microalign.devices.serial.emulators.pty import Fault, PtyEmulator
 from microalign.engine.errors import MicroalignError
-from microalign.engine.protocols import FocusStage, Platform
+from microalign.engine.protocols import FocusStage, Platform, Warnings
 
 __all__ = [
     "DEFAULT_CYCLE_DIST",
@@ -71,11 +75,12 @@ def _checksum(body: str) -> str:
     return f"{-sum(body.encode('ascii')) % 256:02X}"
 
 
+def _ordered(flags: set[str]) -> list[str]:
+    return [f for f in FLAG_PRIORITY if f in flags] + sorted(flags.difference(FLAG_PRIORITY))
+
+
 def _highest(flags: set[str]) -> str:
-    for flag in FLAG_PRIORITY:
-        if flag in flags:
-            return flag
-    return "--"
+    return next(iter(_ordered(flags)), "--")
 
 
 @dataclass
@@ -106,6 +111,8 @@ class _Axis:
     cycle: int | None
     flags: set[str] = field(default_factory=set)
     motion: _Motion | None = None
+    backend_flags: Callable[[], tuple[str, ...]] | None = None
+    """The backend's own warning flags (a simulated fault), read at every use."""
 
     def __post_init__(self) -> None:
         lo, hi = self.limits
@@ -117,14 +124,29 @@ class _Axis:
             return self.motion.at(now)
         return round((self.read() - self.offset) / self.unit_per_step)
 
+    def backend(self) -> set[str]:
+        """The backend's warning flags now (none if it reports none)."""
+        try:
+            return set(self.backend_flags()) if self.backend_flags is not None else set()
+        except MicroalignError as exc:
+            log.warning("zaber emulator: backend warning flags failed: %s", exc)
+            return set()
+
+    def all_flags(self) -> set[str]:
+        """The axis's own flags and the backend's."""
+        return self.flags | self.backend()
+
     def put(self, steps: int) -> None:
         lo, hi = self.limits
         value = min(max(self.offset + steps * self.unit_per_step, lo), hi)
         try:
             self.write(value)
-        except MicroalignError as exc:  # the backend refused: report it as a limit fault
-            log.warning("zaber emulator: backend refused %r: %s", value, exc)
-            self.flags.add("FE")
+        except MicroalignError as exc:
+            if self.backend():  # a backend fault: its flag shows while it lasts
+                log.warning("zaber emulator: backend faulted on %r: %s", value, exc)
+            else:  # the backend refused: report it as a limit fault
+                log.warning("zaber emulator: backend refused %r: %s", value, exc)
+                self.flags.add("FE")
 
 
 class ZaberEmulator(PtyEmulator):
@@ -165,10 +187,12 @@ class ZaberEmulator(PtyEmulator):
         offset: float,
         limits: tuple[float, float],
         cycle: int | None = None,
+        flags: Callable[[], tuple[str, ...]] | None = None,
     ) -> None:
         """Add axis ``axis`` (1-9) to device ``address`` (1-99): ``read``/``write`` get and
         set the backend value, ``value = offset + steps * unit_per_step``; ``limits`` (backend
-        units) give ``limit.min``/``limit.max``; ``cycle`` is ``limit.cycle.dist`` (rotary)."""
+        units) give ``limit.min``/``limit.max``; ``cycle`` is ``limit.cycle.dist`` (rotary);
+        ``flags`` gives the backend's own warning flags (see the module docstring)."""
         if not 1 <= address <= 99 or not 1 <= axis <= 9:
             raise ValueError(f"address must be 1-99 and axis 1-9, not {address} and {axis}")
         if not unit_per_step > 0:
@@ -177,8 +201,8 @@ class ZaberEmulator(PtyEmulator):
             axes = self.devices.setdefault(address, {})
             if axis in axes:
                 raise ValueError(f"device {address} already has an axis {axis}")
-            flags = set() if self.homed else {"WR"}
-            axes[axis] = _Axis(read, write, unit_per_step, offset, limits, cycle, flags)
+            own = set() if self.homed else {"WR"}
+            axes[axis] = _Axis(read, write, unit_per_step, offset, limits, cycle, own, backend_flags=flags)
 
     def add_focus_stage(
         self,
@@ -191,7 +215,14 @@ class ZaberEmulator(PtyEmulator):
     ) -> None:
         """Serve ``stage`` (an opened focus stage) as axis ``axis`` of device ``address``."""
         self.add_axis(
-            address, axis, stage.position_um, stage.move_to, um_per_step, offset_um, stage.limits_um()
+            address,
+            axis,
+            stage.position_um,
+            stage.move_to,
+            um_per_step,
+            offset_um,
+            stage.limits_um(),
+            flags=_flags_of(stage),
         )
 
     def add_platform(
@@ -232,7 +263,7 @@ class ZaberEmulator(PtyEmulator):
                 lim_y,
             ),
         ):
-            self.add_axis(addr, ax, read, write, step, off, lim, round(360.0 / step))
+            self.add_axis(addr, ax, read, write, step, off, lim, round(360.0 / step), _flags_of(platform))
 
     # ------------------------------------------------------------------ bytes in
     def feed(self, data: bytes) -> None:
@@ -300,7 +331,7 @@ class ZaberEmulator(PtyEmulator):
         axes = self._axes(address, axis) or []
         flags: set[str] = set()
         for a in axes:
-            flags |= a.flags
+            flags |= a.all_flags()
         busy = any(a.motion is not None for a in axes)
         flag = _highest(flags)
         body = f"{address:02d} {axis}" + ("" if mid is None else f" {mid:02d}")
@@ -343,7 +374,7 @@ class ZaberEmulator(PtyEmulator):
                 self._start(ax, t, now, fault)
             return "OK", "0"
         if cmd == "warnings" and args in ([], ["clear"]):
-            flags = [f for f in FLAG_PRIORITY if any(f in ax.flags for ax in axes)]
+            flags = _ordered(set().union(*(ax.all_flags() for ax in axes)))
             if args:
                 for ax in axes:
                     ax.flags &= {"WR", "WH"}
@@ -395,6 +426,10 @@ class ZaberEmulator(PtyEmulator):
                     ax.flags.add(motion.flag)
                 elif motion.homing:
                     ax.flags -= {"WR", "WH"}
+
+
+def _flags_of(backend: object) -> Callable[[], tuple[str, ...]] | None:
+    return backend.warning_flags if isinstance(backend, Warnings) else None
 
 
 def _is_int(text: str) -> bool:
