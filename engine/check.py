@@ -486,11 +486,12 @@ class _Checker:
             if not axes:
                 self.err((*path, "inside"), f"{who} has no position to watch")
             elif given != axes:
-                what = {3: "x, y and z", 2: "theta_x and theta_y", 1: "its one axis"}[axes]
-                self.err(
-                    (*path, "inside"),
-                    f"{who} has {axes} axes: give {axes} [low, high] ranges ({what}), not {given}",
-                )
+                what = {
+                    3: "3 axes: give 3 [low, high] ranges (x, y, z)",
+                    2: "2 axes: give 2 [low, high] ranges (theta_x, theta_y)",
+                    1: "1 axis: give 1 [low, high] range",
+                }[axes]
+                self.err((*path, "inside"), f"{who} has {what}, not {given}")
 
     def collect_ids(self, items: list[Item], path: Path_) -> None:
         for i, item in enumerate(items):

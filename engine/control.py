@@ -150,6 +150,12 @@ class RunControl:
     def aborting(self) -> bool:
         return self.state == "aborting"
 
+    @property
+    def abort_reason(self) -> str:
+        """Why the run aborts: "run aborted (ctl)", "... (second Ctrl-C)", ..."""
+        with self._cond:
+            return f"run aborted ({self._abort_by or 'Ctrl-C'})"
+
     def request_pause(self, by: str) -> tuple[bool, str]:
         with self._cond:
             if self._state == "aborting":

@@ -1,13 +1,13 @@
-"""The control socket of a running run, ``RUN_DIR/control.sock``: the transport of ``microalign ctl``.
+"""The control socket of a run, ``RUN_DIR/control.sock``: the transport of ``microalign ctl``.
 
-One exchange per connection: the client sends one JSON object on one line (UTF-8, ending in
-``\\n``), ``{"command": "<name>", ...fields}``; the server calls ``handle(request)`` on its one
-thread (so one request at a time), sends back what it returns as one JSON object on one line and
-closes. A request it cannot use (not UTF-8, not JSON, not an object, no string ``"command"``, a
-line over 64 KiB, no newline before the client closes or within 2 s) and an exception raised by
-``handle`` are answered ``{"ok": false, "error": "<what went wrong>"}``; the server serves on.
-Only the run's owner may connect: the file is mode 0600 and the server refuses a peer whose uid
-(``SO_PEERCRED``) is not its own. A path too long for ``sockaddr_un`` is reached as
+One exchange per connection: the client sends one JSON object on one line (UTF-8, ``\\n``-ended),
+``{"command": "<name>", ...fields}``; the server calls ``handle(request)`` on its one thread (one
+request at a time), sends back what it returns as one JSON object on one line and closes. A
+request it cannot use (not UTF-8, not JSON, not an object, no string ``"command"``, a line over
+64 KiB, no newline before the client closes or within 2 s) and an exception raised by ``handle``
+are answered ``{"ok": false, "error": "<what went wrong>"}``; the server serves on. Only the
+run's owner may connect: the file is mode 0600 and the server refuses a peer whose uid
+(``SO_PEERCRED``) is not its own. A path too long for ``sockaddr_un`` is reached through
 ``/proc/self/fd/<fd of the run dir>/control.sock``. Linux only.
 """
 
@@ -33,10 +33,9 @@ __all__ = ["MAX_LINE", "READ_DEADLINE_S", "SOCKET_NAME", "ControlServer", "reque
 SOCKET_NAME = "control.sock"
 MAX_LINE = 64 * 1024  # bytes in a request line, newline excluded
 READ_DEADLINE_S = 2.0  # a client has this long to send its line: a silent one cannot stall the run
+_KILLED = "(not started, or killed; `microalign repair` salvages a killed run)"
 _TICK_S = 0.2  # how often the server thread looks at its stop flag
 _MAX_ADDRESS = 100  # sockaddr_un holds 107 bytes; longer paths go through /proc/self/fd
-_JSON_TYPES = {dict: "an object", list: "an array", str: "a string", int: "a number", float: "a number"}
-_JSON_TYPES |= {bool: "a boolean", type(None): "null"}
 
 log = logging.getLogger(__name__)
 
@@ -77,9 +76,9 @@ def _parse(line: bytes) -> dict[str, Any]:
     except (ValueError, RecursionError) as exc:
         raise _BadRequest(f"request is not JSON: {exc}") from None
     if not isinstance(obj, dict):
-        raise _BadRequest(f"request must be a JSON object, not {_JSON_TYPES[type(obj)]}")
+        raise _BadRequest(f"request must be a JSON object, got {json.dumps(obj)[:40]}")
     if not isinstance(obj.get("command"), str):
-        got = f"not {_JSON_TYPES[type(obj['command'])]}" if "command" in obj else "missing"
+        got = f"got {json.dumps(obj['command'])[:40]}" if "command" in obj else "it has none"
         raise _BadRequest(f'request needs a string "command" ({got})')
     return obj
 
@@ -93,7 +92,6 @@ class ControlServer:
         self._stop = threading.Event()
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
-        self._inode: tuple[int, int] | None = None  # of our socket file: close() unlinks no other
 
     @property
     def path(self) -> Path:
@@ -110,14 +108,11 @@ class ControlServer:
             try:
                 with _unix_socket(_TICK_S) as probe:
                     _at(self.path, probe.connect)
+                raise MicroalignError(f"{self._run_dir}: the run is already being served by another process")
             except ConnectionRefusedError:  # nobody listens: left by a killed run
                 self.path.unlink(missing_ok=True)
             except OSError as exc:  # a timeout or a full backlog: busy, but maybe alive
                 raise MicroalignError(f"{where}: cannot tell whether a run serves it ({exc})") from None
-            else:
-                raise MicroalignError(
-                    f"{self._run_dir}: the run is already being served (by another process)"
-                )
         sock = _unix_socket(_TICK_S)
         try:
             umask = os.umask(0o077)  # born owner-only: no moment where another user may connect
@@ -126,12 +121,9 @@ class ControlServer:
             finally:
                 os.umask(umask)
             os.chmod(self.path, 0o600)
-            st = os.stat(self.path)
-            self._inode = (st.st_dev, st.st_ino)
             sock.listen(socket.SOMAXCONN)
         except OSError as exc:
             sock.close()
-            self._unlink()
             raise MicroalignError(f"{where}: {exc.strerror or exc}") from None
         self._sock = sock
         self._thread = threading.Thread(target=self._serve, args=(sock,), name="microalign-ctl", daemon=True)
@@ -140,19 +132,15 @@ class ControlServer:
     def close(self) -> None:
         """Stop serving and remove the socket file; safe to call twice, or from ``handle``."""
         self._stop.set()
-        thread, self._thread = self._thread, None
+        thread, self._thread, sock, self._sock = self._thread, None, self._sock, None
+        if sock is not None:  # wake the thread in accept() now rather than at its next tick
+            with contextlib.suppress(OSError), _unix_socket(_TICK_S) as wake:
+                _at(self.path, wake.connect)
         if thread is not None and thread is not threading.current_thread():
             thread.join(READ_DEADLINE_S)  # bounded: a handler stuck forever must not hang the exit
-        sock, self._sock = self._sock, None
         if sock is not None:
             sock.close()
-            self._unlink()
-
-    def _unlink(self) -> None:
-        with contextlib.suppress(OSError):
-            st = os.lstat(self.path)
-            if (st.st_dev, st.st_ino) == self._inode:
-                os.unlink(self.path)
+            self.path.unlink(missing_ok=True)
 
     def _serve(self, sock: socket.socket) -> None:
         while not self._stop.is_set():
@@ -160,25 +148,25 @@ class ControlServer:
                 conn, _ = sock.accept()
             except TimeoutError:
                 continue
-            except OSError:  # EMFILE and the like; or close() closed the socket
-                if not self._stop.is_set():
-                    log.exception("control socket %s: accept failed", self.path)
-                    time.sleep(_TICK_S)
+            except OSError:  # EMFILE and the like: try again at the next tick
+                log.exception("control socket %s: accept failed", self.path)
+                time.sleep(_TICK_S)
                 continue
             with conn:
+                if self._stop.is_set():
+                    break
                 try:
                     self._serve_one(conn)
-                except OSError as exc:  # the client went away: its loss only
-                    log.debug("control socket %s: client lost: %s", self.path, exc)
-                except Exception:
-                    log.exception("control socket %s: a connection failed", self.path)
+                except Exception as exc:  # never the server's end; an OSError: the client went away
+                    level = logging.DEBUG if isinstance(exc, OSError) else logging.ERROR
+                    log.log(level, "control socket %s: a connection failed", self.path, exc_info=True)
 
     def _serve_one(self, conn: socket.socket) -> None:
         creds = conn.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
         _pid, uid, _gid = struct.unpack("3i", creds)
         try:
             if uid != os.geteuid():
-                raise _BadRequest(f"refused: uid {uid} may not control this run of uid {os.geteuid()}")
+                raise _BadRequest(f"refused: uid {uid} is not the owner of this run (uid {os.geteuid()})")
             req = _parse(self._read_line(conn))
             try:
                 data = _encode(self._handle(req))
@@ -194,8 +182,7 @@ class ControlServer:
         deadline = time.monotonic() + READ_DEADLINE_S
         buf = bytearray()
         while (end := buf.find(b"\n")) < 0 and len(buf) <= MAX_LINE:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if (remaining := deadline - time.monotonic()) <= 0:
                 raise _BadRequest(f"no complete request line within {READ_DEADLINE_S:g} s")
             if self._stop.is_set():
                 raise _BadRequest("the run is closing its control socket")
@@ -213,19 +200,15 @@ def _not_running(run_dir: Path) -> str:
     try:
         status = json.loads((run_dir / "summary.json").read_text(encoding="utf-8")).get("status")
     except FileNotFoundError:
-        return (
-            f"{run_dir}: no control socket: the run is not running "
-            "(not started, or killed; `microalign repair` salvages a killed run)"
-        )
+        return f"{run_dir}: no control socket: the run is not running {_KILLED}"
     except (OSError, ValueError, AttributeError):
         status = None
     return f"{run_dir}: the run has finished (status {status if isinstance(status, str) else 'unknown'})"
 
 
 def request(run_dir: Path, command: str, timeout_s: float = 5.0, **fields: Any) -> dict[str, Any]:
-    """Send ``{"command": command, **fields}`` to the run in ``run_dir``; return its reply.
-
-    Raises MicroalignError, naming ``run_dir``, when the run is not there to answer."""
+    """Send ``{"command": command, **fields}`` to the run in ``run_dir`` and return its reply; raise
+    MicroalignError, naming ``run_dir``, when the run is not there to answer."""
     run_dir, path = Path(run_dir), Path(run_dir) / SOCKET_NAME
     if not run_dir.is_dir():
         why = "not a directory" if run_dir.exists() else "no such directory"
@@ -256,12 +239,10 @@ def request(run_dir: Path, command: str, timeout_s: float = 5.0, **fields: Any) 
         raise MicroalignError(f"{run_dir}: the run did not answer within {timeout_s:g} s") from None
     except OSError as exc:
         raise MicroalignError(f"{run_dir}: talking to the run over {path} failed: {exc.strerror}") from None
-    raw = bytes(buf).split(b"\n", 1)[0]
-    try:
+    raw, reply = bytes(buf).split(b"\n", 1)[0], None
+    with contextlib.suppress(ValueError):
         reply = json.loads(raw.decode("utf-8"))
-    except ValueError:
-        reply = None
     if not isinstance(reply, dict):
         got = f"got {raw[:200]!r}" if raw else "it closed the connection without answering"
-        raise MicroalignError(f"{run_dir}: the run's reply is not a JSON object ({got})") from None
+        raise MicroalignError(f"{run_dir}: the run's reply is not a JSON object ({got})")
     return reply

@@ -187,7 +187,7 @@ class Runner:
                 status = "succeeded"
             except (KeyboardInterrupt, RunAborted) as exc:
                 status = "aborted"
-                why = str(exc) if isinstance(exc, RunAborted) else "run aborted (Ctrl-C)"
+                why = str(exc) if isinstance(exc, RunAborted) else self.control.abort_reason
                 self.error = self.error or {"kind": "aborted", "message": why}
             except _StepFailed:
                 status = "failed"
@@ -548,7 +548,7 @@ class Runner:
         """Record a step's failure (the run's error is the step's)."""
         status = "failed"
         if isinstance(exc, (KeyboardInterrupt, RunAborted)):
-            why = str(exc) if isinstance(exc, RunAborted) and str(exc) else "run aborted"
+            why = str(exc) if isinstance(exc, RunAborted) and str(exc) else self.control.abort_reason
             status, message = (
                 "aborted",
                 f"step {step.id!r} interrupted: {why.removeprefix(f'step {step.id!r}: ')}",
@@ -621,7 +621,7 @@ class Runner:
         self.control_event(
             "step_error_skipped",
             "warning",
-            f"step {step.id!r} failed and is skipped (on_error: skip); the run goes on",
+            f"step {step.id!r} failed and is skipped (on_error: skip); the run goes on: {error.get('message')}",
             {"step": step.id, "seq": info.seq, "error": error.get("message")},
         )
 

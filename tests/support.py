@@ -61,3 +61,15 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 120, **env: st
         env=cli_env(**env),
     )
     return Cli(proc.returncode, proc.stdout, proc.stderr)
+
+
+def ctrl_c_twice(proc: subprocess.Popen) -> None:  # type: ignore[type-arg]
+    """An operator's two Ctrl-C: the first pauses the run at its next safe point, the second
+    aborts it at once (even mid-move)."""
+    import signal
+    import time
+
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.2)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import textwrap
@@ -12,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from support import assert_verifies, cli_env, run_cli
+from support import assert_verifies, cli_env, ctrl_c_twice, run_cli
 
 RECIPE = """
     name: recorded
@@ -78,7 +77,7 @@ def test_sigint_leaves_a_complete_record(tmp_path, rerun_env) -> None:
     while not any('"step":"end"' in p.read_text() for p in logs.glob("*/events.jsonl")):
         assert time.monotonic() < deadline and proc.poll() is None
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    ctrl_c_twice(proc)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
     run_dir = Path(json.loads(out)["run_dir"])

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from support import ROOT, assert_verifies, cli_env, run_cli
+from support import ROOT, assert_verifies, cli_env, ctrl_c_twice, run_cli
 
 ALIGN = ROOT / "recipes" / "align_tube_to_hole.yaml"
 
@@ -49,7 +49,10 @@ def stop_after(proc: subprocess.Popen[bytes], logs: Path, steps: int, sig: signa
         if found and found[0].read_text().count('"event":"step_finished"') >= steps:
             break
         time.sleep(0.02)
-    proc.send_signal(sig)
+    if sig == signal.SIGINT:
+        ctrl_c_twice(proc)
+    else:
+        proc.send_signal(sig)
     proc.wait(timeout=60)
     return found[0].parent
 

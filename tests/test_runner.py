@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import textwrap
@@ -11,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from support import cli_env
+from support import cli_env, ctrl_c_twice
 from toy_plugin import journal_lines
 
 from microalign.engine.load import load_recipe
@@ -245,7 +244,7 @@ def test_sigint_aborts_with_devices_stopped_and_record_closed(tmp_path) -> None:
         assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.stderr else ""
         time.sleep(0.05)
     time.sleep(0.3)
-    proc.send_signal(signal.SIGINT)
+    ctrl_c_twice(proc)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
     assert "Traceback" not in out + err

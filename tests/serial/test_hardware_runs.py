@@ -18,7 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from support import ROOT, cli_env, run_cli
+from support import ROOT, cli_env, ctrl_c_twice, run_cli
 
 from microalign.devices.serial.mp285 import MP285, MP285Params
 from microalign.engine.clock import RealClock
@@ -194,7 +194,7 @@ def test_ctrl_c_during_a_move_interrupts_the_controller(emulate, tmp_path: Path)
             break
         time.sleep(0.05)
     time.sleep(0.8)
-    proc.send_signal(signal.SIGINT)
+    ctrl_c_twice(proc)
     stdout, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 130, stderr
     result = json.loads(stdout)
