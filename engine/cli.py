@@ -315,7 +315,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from microalign.engine.load import load_recipe
     from microalign.engine.observe import Observers
     from microalign.engine.run import RecordingOptions
-    from microalign.engine.runner import Runner, refuse_unanswerable
+    from microalign.engine.run_policy import refuse_unanswerable
+    from microalign.engine.runner import Runner
 
     plugins = _plugins(args.plugin)
     resume = None

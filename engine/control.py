@@ -81,6 +81,14 @@ class Terminal:
         except (ValueError, OSError):
             return False
 
+    def _foreground(self) -> bool:
+        """Whether the run is the terminal's foreground job (reading from the background
+        would stop the process: there, only ctl and signals reach it)."""
+        try:
+            return os.tcgetpgrp(self.inp.fileno()) == os.getpgrp()
+        except (OSError, ValueError, AttributeError):
+            return True
+
     def say(self, text: str) -> None:
         print(text, file=self.out, flush=True)
 
@@ -89,7 +97,7 @@ class Terminal:
 
     def line(self, timeout_s: float) -> str | None:
         """A line typed within ``timeout_s`` (stripped, lower case), else None."""
-        if self.closed:
+        if self.closed or not self._foreground():
             time.sleep(timeout_s)
             return None
         try:
@@ -300,9 +308,10 @@ class RunControl:
 
     def _sigint(self, _sig: int, _frame: Any) -> None:
         with self._cond:
-            state, abort_by = self._state, self._abort_by
+            state = self._state
+        # KeyboardInterrupt, not RunAborted: a step's own `except Exception` must not catch it
         if state == "aborting":
-            raise RunAborted(f"run aborted ({abort_by or 'Ctrl-C'})")
+            raise KeyboardInterrupt
         if self._asking or state in ("pausing", "paused"):
             self.abort("second Ctrl-C" if state != "running" else "Ctrl-C")
             raise KeyboardInterrupt
@@ -328,12 +337,14 @@ class RunControl:
         return {"ok": ok, "message": message, **self.status()} if ok else {"ok": False, "error": message}
 
     def status(self) -> dict[str, Any]:
+        control = self.stats.as_dict()
         with self._cond:
             out: dict[str, Any] = {"state": self._state, "pid": os.getpid()}
             if self._state == "paused":
                 out["paused_at"] = self._where
                 if self._paused_at is not None:
                     out["paused_for_s"] = round(time.monotonic() - self._paused_at, 3)
+                    control["paused_s"] = round(control["paused_s"] + out["paused_for_s"], 3)
         out.update(self.describe())
-        out["control"] = self.stats.as_dict()
+        out["control"] = control
         return out

@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
-import traceback
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -19,30 +18,27 @@ from pydantic import BaseModel, ValidationError
 
 from microalign.engine import expr
 from microalign.engine.clock import Clock, RealClock
-from microalign.engine.compiled import Compiled, CompiledDevice, CompiledRepeat, CompiledStep
-from microalign.engine.context import Answer, DeviceContext, EmulationContext, StepContext, StepLogger
+from microalign.engine.compiled import Compiled, CompiledRepeat, CompiledStep
+from microalign.engine.context import StepContext, StepLogger
 from microalign.engine.control import RunControl
 from microalign.engine.diagnostics import Diagnostics, RecipeError
 from microalign.engine.errors import (
     DeviceError,
-    LimitError,
-    MeasurementError,
     MicroalignError,
     PluginError,
     RunAborted,
-    StepTimeout,
 )
 from microalign.engine.located_errors import report_validation, validate_strict
 from microalign.engine.observe import Observers
-from microalign.engine.protocols import Camera, FocusStage, Frame, GroundTruth, Manipulator, Platform
+from microalign.engine.protocols import Camera
 from microalign.engine.record import RunRecord, jsonable, new_run_dir
-from microalign.engine.registry import device_refs
 from microalign.engine.resume import Resume
-from microalign.engine.run import ControlEvent, RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
+from microalign.engine.run import RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
+from microalign.engine.run_devices import RunDevices
+from microalign.engine.run_policy import RunPolicy, StepFailed, refuse_unanswerable
 from microalign.engine.signals import abort_on_sigterm, no_interrupts, step_alarm
-from microalign.engine.values import GrabbedFrame, LoggedValue
-from microalign.engine.watch import Suspend, Trip, Watcher
-from microalign.engine.watch import describe as describe_watch
+from microalign.engine.values import LoggedValue
+from microalign.engine.watch import Suspend, Watcher
 
 __all__ = ["RunResult", "Runner"]
 
@@ -56,11 +52,7 @@ class RunResult:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
-class _StepFailed(Exception):
-    """Internal: a step failed; the error is already recorded."""
-
-
-class Runner:
+class Runner(RunDevices, RunPolicy):
     """Runs one compiled recipe once."""
 
     def __init__(
@@ -189,7 +181,7 @@ class Runner:
                 status = "aborted"
                 why = str(exc) if isinstance(exc, RunAborted) else self.control.abort_reason
                 self.error = self.error or {"kind": "aborted", "message": why}
-            except _StepFailed:
+            except StepFailed:
                 status = "failed"
             except MicroalignError as exc:
                 status = "failed"
@@ -231,182 +223,6 @@ class Runner:
                 self.server = server
                 self.record.event("control_socket", path=str(server.path))
 
-    # ------------------------------------------------------------------ devices
-    def open_devices(self, specs: Mapping[str, CompiledDevice]) -> None:
-        missing = [n for n, s in self.c.recipe.devices.items() if n not in specs and (self.dry_run or s.use)]
-        if missing and self.dry_run:
-            raise MicroalignError(
-                "cannot dry-run: device(s) "
-                + ", ".join(repr(m) for m in missing)
-                + " have no 'fake:' and are not simulated"
-            )
-        for name in _device_order(specs):
-            spec = specs[name]
-            ctx = DeviceContext(name, self.devices, self.clock, self.recipe_dir)
-            real = self.c.devices["real"].get(name) if self.emulate else None
-            if real is not None and real.kind.emulator is not None:
-                self.open_emulated(name, spec, real, ctx)
-                continue
-            self.devices[name] = self.open_device(name, spec, ctx)
-            self.record.event("device_opened", device=name, type=spec.kind.name)
-
-    def open_device(self, name: str, spec: CompiledDevice, ctx: DeviceContext, params: Any = None) -> object:
-        """Build and open one device; an unexpected exception becomes a DeviceError naming it."""
-        try:
-            dev = spec.kind.cls(spec.params if params is None else params, ctx)
-        except MicroalignError:
-            raise
-        except Exception as exc:
-            raise DeviceError(name, "open", None, f"{type(exc).__name__}: {exc}") from exc
-        self.devices[name] = dev  # stopped and closed at the end even if open() fails
-        try:
-            dev.open()
-        except MicroalignError:
-            raise
-        except Exception as exc:
-            raise DeviceError(name, "open", None, f"{type(exc).__name__}: {exc}") from exc
-        return dev
-
-    def open_emulated(
-        self, name: str, fake: CompiledDevice, real: CompiledDevice, ctx: DeviceContext
-    ) -> None:
-        """``--emulate``: open the fake, serve the real driver's protocol backed by it, and open
-        the real driver on the emulator's port. Steps and other devices see the real driver."""
-        emulator = real.kind.emulator
-        if emulator is None:
-            raise MicroalignError(f"device {name!r} ({real.kind.name}) has no emulator")
-        backing = self.open_device(name, fake, ctx)
-        del self.devices[name]
-        self.backing[name] = backing
-        emulation = EmulationContext(name, self.emulators, self.closers)
-        try:
-            params = emulator(real.params, backing, emulation)
-        except MicroalignError:
-            raise
-        except Exception as exc:
-            raise DeviceError(name, "emulate", None, f"{type(exc).__name__}: {exc}") from exc
-        self.open_device(name, real, ctx, params)
-        self.record.event(
-            "device_opened",
-            device=name,
-            type=real.kind.name,
-            emulated_by=fake.kind.name,
-            port=getattr(params, "port", None),
-        )
-
-    def describe_devices(self) -> dict[str, dict[str, Any]]:
-        """What the run record says of each device a step can use (see ``RunInfo.devices``)."""
-        out: dict[str, dict[str, Any]] = {}
-        for name, dev in self.devices.items():
-            kind = _kind(dev)
-            if kind is None:
-                continue
-            entry: dict[str, Any] = {"kind": kind, "type": type(dev).__name__}
-            spec = self.c.devices["fake" if self.dry_run else "real"].get(name)
-            if spec is not None:
-                entry["type"] = spec.kind.name
-            try:
-                if isinstance(dev, Camera):
-                    entry["size_px"] = list(dev.image_size_px())
-                else:
-                    entry["limits"] = jsonable(_limits(dev))
-                    entry["initial"] = _position(dev)
-                    if isinstance(dev, Platform):
-                        entry["stacking"] = dev.stacking()
-            except MicroalignError as exc:
-                entry["error"] = str(exc)
-            out[name] = entry
-        return out
-
-    def device_state(self) -> dict[str, Any]:
-        """Every moving device's position, read back now (a device that fails to answer: null)."""
-        state: dict[str, Any] = {}
-        for name, dev in self.devices.items():
-            if isinstance(dev, (Manipulator, Platform, FocusStage)) and not isinstance(dev, GroundTruth):
-                try:
-                    state[name] = _position(dev)
-                except MicroalignError:
-                    state[name] = None
-        return state
-
-    def restore(self, state: Mapping[str, Any]) -> None:
-        """Resuming: put every moving device back where the record last saw it (a device that is
-        there already does not move; one outside its limits is refused before it moves)."""
-        for name, value in state.items():
-            dev = self.devices.get(name)
-            if value is None or dev is None:
-                continue
-            if isinstance(dev, Manipulator):
-                x, y, z = (float(v) for v in value)
-                dev.move_to((x, y, z))
-            elif isinstance(dev, Platform):
-                tx, ty = (float(v) for v in value)
-                dev.rotate_to((tx, ty))
-            elif isinstance(dev, FocusStage):
-                dev.move_to(float(value))
-        self.record.event("devices_restored", state=dict(state))
-
-    def moved(self, info: StepInfo, device: str, command: str, target: Any) -> None:
-        """A step commands a move: record it, and refuse it if it breaks the limits given."""
-        self.plan.append(
-            {"step": info.id, "seq": info.seq, "device": device, "command": command, "target": target}
-        )
-        self.record.event("move", step=info.id, seq=info.seq, device=device, command=command, target=target)
-        limits = self.limits.get(device)
-        if limits is None:
-            return
-        values = target if isinstance(target, list) else [target]
-        ranges = [limits] if not isinstance(limits[0], list | tuple) else list(limits)
-        names = ("theta_x", "theta_y") if len(values) == 2 else ("x", "y", "z") if len(values) == 3 else ("",)
-        unit = "deg" if len(values) == 2 else "um"
-        for axis, value, (lo, hi) in zip(names, values, ranges, strict=False):
-            if not lo <= value <= hi:
-                what = f"{axis} = {value:g} {unit}" if axis else f"{value:g} {unit}"
-                shown = ", ".join(f"{v:g}" for v in values)
-                raise LimitError(
-                    device,
-                    f"{command}([{shown}])" if isinstance(target, list) else f"{command}({shown})",
-                    None,
-                    f"{what} is outside the limits [{lo:g}, {hi:g}] {unit} of the real device; nothing moved",
-                )
-
-    def frame_grabbed(self, info: StepInfo, camera: str, frame: Frame) -> None:
-        grabbed = GrabbedFrame(
-            self.frames_seen, camera, frame.image, frame.timestamp_s, dict(frame.meta), self.device_state()
-        )
-        self.frames_seen += 1
-        self.obs.frame_grabbed(self.info, info, grabbed)
-
-    def truth(self) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for name, dev in self.devices.items():
-            if isinstance(dev, GroundTruth):
-                try:
-                    out[name] = jsonable(dev.truth())
-                except Exception as exc:  # truth is for the record; never fail a run on it
-                    out[name] = {"error": f"{type(exc).__name__}: {exc}"}
-        return out
-
-    def stop_devices(self) -> list[str]:
-        problems: list[str] = []
-        for group in (self.devices, self.backing):
-            for name, dev in reversed(list(group.items())):
-                for action in ("stop", "close"):
-                    try:
-                        getattr(dev, action)()
-                    except Exception as exc:  # every device must get stop() and close()
-                        problems.append(f"{name}.{action}(): {type(exc).__name__}: {exc}")
-                self.record.event(
-                    "device_closed", device=name, **({"backing": True} if group is self.backing else {})
-                )
-        for close in reversed(self.closers):
-            try:
-                close()
-            except Exception as exc:  # an emulator that will not close must not lose the record
-                problems.append(f"closing an emulator: {type(exc).__name__}: {exc}")
-        self.closers.clear()
-        return problems
-
     # ------------------------------------------------------------------ steps
     def run_items(self, items: tuple[CompiledStep | CompiledRepeat, ...], iteration: tuple[int, ...]) -> None:
         for item in items:
@@ -443,7 +259,7 @@ class Runner:
             self.record.event("warning", message=msg)
             if loop.fail_if_not_converged:
                 self.error = {"kind": "MeasurementError", "message": msg}
-                raise _StepFailed
+                raise StepFailed
 
     def run_step(self, step: CompiledStep, iteration: tuple[int, ...]) -> None:
         info = StepInfo(step.id, step.kind.name, self.seq, iteration)
@@ -480,12 +296,11 @@ class Runner:
                     attempt += 1
                     continue
                 self.step_failed(step, info, exc, duration)
-                if step.on_error == "skip" and self.error is not None and _skippable(exc):
-                    self.skip_failed(step, info)
+                if self.skip_failed(step, info, exc):
                     return
                 if isinstance(exc, (KeyboardInterrupt, RunAborted)):
                     raise
-                raise _StepFailed from exc
+                raise StepFailed from exc
         self.step_done(step, info, result, time.perf_counter() - t0)
 
     def attempt(self, step: CompiledStep, info: StepInfo, params: BaseModel, attempt: int) -> BaseModel:
@@ -543,201 +358,6 @@ class Runner:
             state=self.device_state(),
         )
         self.obs.step_finished(self.info, info, StepResult("ok", duration, outputs))
-
-    def step_failed(self, step: CompiledStep, info: StepInfo, exc: BaseException, duration: float) -> None:
-        """Record a step's failure (the run's error is the step's)."""
-        status = "failed"
-        if isinstance(exc, (KeyboardInterrupt, RunAborted)):
-            why = str(exc) if isinstance(exc, RunAborted) and str(exc) else self.control.abort_reason
-            status, message = (
-                "aborted",
-                f"step {step.id!r} interrupted: {why.removeprefix(f'step {step.id!r}: ')}",
-            )
-        elif isinstance(exc, StepTimeout):
-            status, message = "timeout", f"step {step.id!r} ran over its timeout_s={step.timeout_s}"
-        elif isinstance(exc, (DeviceError, MeasurementError, RecipeError, MicroalignError)):
-            text = str(exc)
-            own = f"step {step.id!r}: "  # the context's own errors name the step already
-            message = f"step {step.id!r} ({step.kind.name}): {text.removeprefix(own)}"
-        else:
-            message = (
-                f"step {step.id!r} ({step.kind.name}): internal error in plugin "
-                f"{step.kind.plugin!r}: {type(exc).__name__}: {exc}"
-            )
-        tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
-        self.step_status[step.id] = status
-        self.error = {"kind": type(exc).__name__, "message": message, "step": step.id}
-        self.record.event(
-            "step_finished",
-            step=step.id,
-            seq=info.seq,
-            status=status,
-            duration_s=round(duration, 6),
-            error=message,
-            traceback=tb,
-        )
-        self.obs.step_finished(self.info, info, StepResult(status, duration, {}, message))  # type: ignore[arg-type]
-
-    # ------------------------------------------------------------------ failure policy
-    def retry_allowed(self, step: CompiledStep, exc: BaseException, attempt: int) -> bool:
-        retry = step.retry
-        if retry is None or attempt > retry.max:
-            return False
-        kind = _error_kind(exc)
-        return kind is not None and kind in retry.on
-
-    def retry(self, step: CompiledStep, info: StepInfo, exc: BaseException, attempt: int) -> None:
-        retry = step.retry
-        if retry is None:
-            return
-        self.control.stats.retries += 1
-        self.retried[step.id] = self.retried.get(step.id, 0) + 1
-        self.control_event(
-            "step_retry",
-            "warning",
-            f"step {step.id!r} failed ({_error_kind(exc)}: {exc}); retry {attempt} of {retry.max} "
-            f"in {retry.delay_s:g} s",
-            {
-                "step": step.id,
-                "seq": info.seq,
-                "attempt": attempt + 1,
-                "of": retry.max + 1,
-                "kind": _error_kind(exc),
-                "error": str(exc),
-                "delay_s": retry.delay_s,
-            },
-        )
-        self.control.wait(retry.delay_s, f"before retrying step {step.id!r}")
-
-    def skip_failed(self, step: CompiledStep, info: StepInfo) -> None:
-        """``on_error: skip``: the failure is recorded and the run goes on without the outputs."""
-        error = self.error or {}
-        self.error = None
-        self.step_status[step.id] = "failed (on_error: skip)"
-        self.outputs.pop(step.id, None)
-        self.control.stats.skipped_on_error.append(
-            {"step": step.id, "seq": info.seq, "error": error.get("message")}
-        )
-        self.control_event(
-            "step_error_skipped",
-            "warning",
-            f"step {step.id!r} failed and is skipped (on_error: skip); the run goes on: {error.get('message')}",
-            {"step": step.id, "seq": info.seq, "error": error.get("message")},
-        )
-
-    # ------------------------------------------------------------------ run control
-    def safe_point(self, info: StepInfo) -> None:
-        """Inside a step (``check_cancelled()``): hold while paused; suspend on a watch."""
-        self.control.checkpoint(f"in step {info.id!r}", step=info.id, seq=info.seq)
-        if self.watcher:
-            trip = self.watcher.tripped()
-            if trip is not None:
-                raise Suspend(trip)
-
-    def suspend(
-        self,
-        trip: Trip,
-        step: CompiledStep,
-        info: StepInfo,
-        *,
-        interrupted: bool,
-        error: BaseException | None = None,
-    ) -> None:
-        """A watch tripped: stop motion, wait until it clears, then (re)run the step; fail the
-        run if it does not clear within its timeout or trips too often."""
-        w, watcher = trip.watch, self.watcher
-        if watcher is None:
-            return
-        stats = self.control.stats
-        stats.suspensions += 1
-        count = watcher.trips[w.name] = watcher.trips.get(w.name, 0) + 1
-        stopped = self.stop_motion()
-        what = f"in step {step.id!r}" if interrupted else f"before step {step.id!r}"
-        fields = {
-            **describe_watch(w),
-            "step": step.id,
-            "seq": info.seq,
-            "reason": trip.reason,
-            "interrupted": interrupted,
-            "trip": count,
-            "stopped": stopped,
-        }
-        if error is not None:
-            fields["error"] = str(error)
-        self.control_event(
-            "suspended",
-            "warning",
-            f"suspended {what}: watch {w.name!r}: {trip.reason}; motion stopped; waiting for it to "
-            f"clear (timeout {w.spec.timeout_s:g} s)",
-            fields,
-        )
-        t0 = time.monotonic()
-        try:
-            if count > w.spec.max_trips:
-                raise MicroalignError(
-                    f"watch {w.name!r} tripped {count} times, more than its max_trips={w.spec.max_trips}: {trip.reason}"
-                )
-            while not watcher.cleared(trip):
-                if time.monotonic() - t0 > w.spec.timeout_s:
-                    raise MicroalignError(
-                        f"watch {w.name!r} still tripped after its timeout_s={w.spec.timeout_s:g}: "
-                        f"{watcher.holds(w) or trip.reason}"
-                    )
-                self.control.wait(w.spec.poll_s, f"suspended {what}")
-        except (MicroalignError, KeyboardInterrupt) as exc:
-            stats.suspended_s += time.monotonic() - t0
-            self.step_failed(step, info, exc, time.monotonic() - t0)
-            if isinstance(exc, (KeyboardInterrupt, RunAborted)):
-                raise
-            raise _StepFailed from exc
-        held = time.monotonic() - t0
-        stats.suspended_s += held
-        again = "running it again" if interrupted else "starting it"
-        self.control_event(
-            "suspension_cleared",
-            "info",
-            f"watch {w.name!r} cleared after {held:.2f} s: {again} (step {step.id!r})",
-            {"watch": w.name, "step": step.id, "seq": info.seq, "suspended_s": held},
-        )
-
-    def stop_motion(self) -> list[str]:
-        """``stop()`` every moving device (a suspension); failures become warnings."""
-        stopped: list[str] = []
-        for name, dev in self.devices.items():
-            if isinstance(dev, (Manipulator, Platform, FocusStage)) and not isinstance(dev, GroundTruth):
-                try:
-                    dev.stop()
-                    stopped.append(name)
-                except Exception as exc:  # a suspension must go on to wait, not fail on this
-                    self.record.event("warning", message=f"{name}.stop(): {type(exc).__name__}: {exc}")
-        return stopped
-
-    def ask(self, info: StepInfo, question: str, details: list[str]) -> Answer:
-        """A step asks the operator (``confirm``); the answer and who gave it are recorded."""
-        self.asked.append(info.seq)
-        yes, by = self.control.ask(question, details, dry_run=self.dry_run)
-        self.control_event(
-            "confirmed" if yes else "declined",
-            "info" if yes else "warning",
-            f"step {info.id!r}: {question} {'yes' if yes else 'no'} ({by})",
-            {"step": info.id, "seq": info.seq, "question": question, "answer": yes, "by": by},
-        )
-        return Answer(yes, by)
-
-    def upcoming(self, info: StepInfo) -> list[dict[str, Any]] | None:
-        """The pre-flight's moves between this step and the next one that asks (None: no plan)."""
-        if self.plan_ahead is None:
-            return None
-        plan, asked = self.plan_ahead
-        here = next((s for s in asked if s >= info.seq), info.seq)
-        end = next((s for s in asked if s > here), None)
-        return [m for m in plan if m["seq"] > here and (end is None or m["seq"] < end)]
-
-    def control_event(self, event: str, level: str, message: str, fields: dict[str, Any]) -> None:
-        """A pause, retry, suspension or answer: in events.jsonl, then to the observers (the
-        console's line, Rerun's /log)."""
-        self.record.event(event, message=message, **fields)
-        self.obs.control_event(self.info, ControlEvent(event, level, message, jsonable(fields), self.current))
 
     def logged(self, info: StepInfo, value: LoggedValue) -> None:
         self.record.event("value", step=info.id, seq=info.seq, kind=type(value).__name__, value=_brief(value))
@@ -852,44 +472,6 @@ class Runner:
         return summary
 
 
-def refuse_unanswerable(compiled: Compiled, dry_run: bool, control: RunControl) -> None:
-    """A real run with a step that asks the operator needs a terminal or ``--yes``: refused
-    before anything opens."""
-    if dry_run or control.assume_yes or control.terminal is not None:
-        return
-    asking = next((s for s in all_steps(compiled.steps) if s.kind.asks_operator), None)
-    if asking is not None:
-        line = compiled.source.where(asking.path).line
-        raise MicroalignError(
-            f"{compiled.source.file}:{line}: step {asking.id!r} ({asking.kind.name}) asks the operator, and "
-            "there is no terminal to answer: run it from a terminal, or give --yes to answer yes "
-            "(no device was opened)"
-        )
-
-
-def all_steps(items: tuple[CompiledStep | CompiledRepeat, ...]) -> Iterator[CompiledStep]:
-    """Every step of a step list, those inside ``repeat`` bodies too, in order."""
-    for item in items:
-        if isinstance(item, CompiledRepeat):
-            yield from all_steps(item.body)
-        else:
-            yield item
-
-
-def _error_kind(exc: BaseException) -> str | None:
-    """How a retry names an error: device_error, measurement_error, or None (not retried)."""
-    if isinstance(exc, DeviceError):
-        return "device_error"
-    if isinstance(exc, MeasurementError):
-        return "measurement_error"
-    return None
-
-
-def _skippable(exc: BaseException) -> bool:
-    """``on_error: skip`` covers failures and timeouts, never an abort."""
-    return not isinstance(exc, (KeyboardInterrupt, RunAborted))
-
-
 def _read_text(path: str) -> str | None:
     try:
         return Path(path).read_text(encoding="utf-8")
@@ -904,61 +486,6 @@ def _merge_truth(initial: dict[str, Any], final: dict[str, Any]) -> dict[str, An
     if len(merged) == 1:
         return dict(next(iter(merged.values())))
     return merged
-
-
-def _kind(dev: object) -> str | None:
-    """The capability a recorded device has (a manipulator before a focus stage: both have
-    ``position_um``, only a manipulator ``move_by``)."""
-    if isinstance(dev, GroundTruth):
-        return None
-    for protocol, kind in (
-        (Camera, "camera"),
-        (Manipulator, "manipulator"),
-        (Platform, "platform"),
-        (FocusStage, "focus_stage"),
-    ):
-        if isinstance(dev, protocol):
-            return kind
-    return None
-
-
-def _position(dev: object) -> Any:
-    if isinstance(dev, Manipulator):
-        return list(dev.position_um())
-    if isinstance(dev, Platform):
-        return list(dev.angles_deg())
-    if isinstance(dev, FocusStage):
-        return dev.position_um()
-    return None
-
-
-def _limits(dev: object) -> Any:
-    if isinstance(dev, Platform):
-        return dev.limits_deg()
-    if isinstance(dev, (Manipulator, FocusStage)):
-        return dev.limits_um()
-    return None
-
-
-def _device_order(specs: Mapping[str, CompiledDevice]) -> list[str]:
-    """Recipe order, except that a device comes after the devices its params name."""
-    order: list[str] = []
-    visiting: set[str] = set()
-
-    def visit(name: str) -> None:
-        if name in order or name not in specs:
-            return
-        if name in visiting:
-            raise MicroalignError(f"devices refer to each other in a cycle through {name!r}")
-        visiting.add(name)
-        for fname, _ in device_refs(specs[name].kind.params):
-            visit(getattr(specs[name].params, fname))
-        visiting.discard(name)
-        order.append(name)
-
-    for name in specs:
-        visit(name)
-    return order
 
 
 def _brief(value: LoggedValue) -> dict[str, Any]:

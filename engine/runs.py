@@ -618,6 +618,21 @@ def _indented(text: str, prefix: str) -> Iterator[str]:
         yield prefix + line
 
 
+CONTROL_EVENTS = frozenset(
+    {
+        "paused",
+        "resumed",
+        "step_retry",
+        "step_error_skipped",
+        "suspended",
+        "suspension_cleared",
+        "confirmed",
+        "declined",
+    }
+)
+"""The run control's events (see engine/control.py and engine/run_policy.py)."""
+
+
 def show_run(run_dir: Path) -> str:
     """One run's summary for people: what ran, how it ended, its outputs, each step's
     executions, warnings, device problems, the simulator's truth and the files."""
@@ -665,6 +680,9 @@ def show_run(run_dir: Path) -> str:
             out.append(f"  {t.id:<{w_id}}  {t.use or '-':<{w_use}}  {_tally_text(t)}")
             if t.error:
                 out.extend(_indented(t.error, "      "))
+    control = [str(x.get("message")) for x in run.events if x.get("event") in CONTROL_EVENTS]
+    if control:
+        out += ["", "run control:", *(f"  {c}" for c in control)]
     warnings = [str(x.get("message")) for x in run.events if x.get("event") == "warning"]
     if warnings:
         out += ["", "warnings:", *(f"  {w}" for w in warnings)]
