@@ -121,6 +121,12 @@ def serial() -> dict[str, float]:
     return {**bench_position_reads(), **bench_emulated_run()}
 
 
+def control() -> dict[str, float]:
+    from bench_control import bench_checkpoint, bench_cycles, bench_roundtrip
+
+    return {**bench_checkpoint(), **bench_roundtrip(), **bench_cycles()}
+
+
 def soak() -> dict[str, object]:
     from bench_soak import bench_soak
 
@@ -145,6 +151,10 @@ TARGETS = {
     "cli_help_s": ("<=", 0.15),
     "render_ms_per_frame": ("<=", 30.0),
     "emulated_align_true_deg": ("<=", 0.05),
+    "control_checkpoint_ns": ("<=", 2000.0),
+    "ctl_roundtrip_ms": ("<=", 20.0),
+    "control_pause_latency_ms_max": ("<=", 250.0),
+    "control_outputs_changed": ("<=", 0),
     "soak_rss_growth_mb": ("<=", 20.0),
     "soak_failed_runs": ("<=", 0),
     "soak_threads_leaked": ("<=", 0),
@@ -155,7 +165,7 @@ TARGETS = {
 
 def main() -> int:
     figures: dict[str, object] = {}
-    for part in (engine_overhead, cli_help, render, pipeline, serial, soak):
+    for part in (engine_overhead, cli_help, render, pipeline, serial, control, soak):
         print(f"bench: {part.__name__} ...", file=sys.stderr, flush=True)
         figures.update(part())
     versions = {}

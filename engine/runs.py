@@ -35,10 +35,11 @@ __all__ = [
     "step_tallies",
 ]
 
-STATUSES = ("succeeded", "failed", "aborted", "killed", "incomplete", "unreadable")
+STATUSES = ("succeeded", "failed", "aborted", "killed", "running", "paused", "incomplete", "unreadable")
 """What a listed run's status can be: the runner's final ones, ``killed`` (marked so by
-``microalign repair``), ``incomplete`` (events but no summary: killed and not yet repaired, or
-still running) and ``unreadable`` (``summary.json`` is corrupt)."""
+``microalign repair``), ``running`` and ``paused`` (its control socket answers), ``incomplete``
+(events but no summary and no live run: killed and not yet repaired) and ``unreadable``
+(``summary.json`` is corrupt)."""
 
 _NAME = re.compile(r"(?P<stamp>\d{8}-\d{6})-(?P<slug>.+)-(?P<id>[0-9a-f]{6})")
 _TAIL_BYTES = 1 << 16
@@ -242,7 +243,7 @@ def read_entry(run_dir: Path) -> RunEntry:
         str(created.get("run_id") or run_id),
         started,
         str(created.get("recipe") or recipe),
-        "unreadable" if problem else "incomplete",
+        "unreadable" if problem else _live(run_dir),
         created.get("dry_run") is True,
         created.get("emulated") is True,
         duration,
@@ -250,6 +251,20 @@ def read_entry(run_dir: Path) -> RunEntry:
         error,
         "; ".join(p for p in (problem, events_problem) if p) or None,
     )
+
+
+def _live(run_dir: Path) -> str:
+    """``running`` or ``paused`` if the run's process answers on its control socket, else
+    ``incomplete``."""
+    from microalign.engine.ctl import SOCKET_NAME, request
+
+    if not (run_dir / SOCKET_NAME).exists():
+        return "incomplete"
+    try:
+        reply = request(run_dir, "status", timeout_s=1.0)
+    except MicroalignError:
+        return "incomplete"
+    return "paused" if reply.get("state") == "paused" else "running"
 
 
 # ------------------------------------------------------------------ listing
@@ -644,7 +659,7 @@ def show_run(run_dir: Path) -> str:
     recipe_file = s.get("recipe_file") or created.get("file")
     status = e.status
     if status == "incomplete":
-        status += " (no summary.json: the run was killed, or is still running)"
+        status += " (no summary.json and no live process: the run was killed; `microalign repair` salvages it)"
     duration = _duration(e.duration_s) + (
         " up to the last event" if run.summary is None and e.duration_s else ""
     )

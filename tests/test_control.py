@@ -120,6 +120,8 @@ def test_pause_mid_focus_holds_and_resumes_to_the_same_outputs(tmp_path, referen
     assert status["state"] == "paused" and status["paused_at"] == "in step 'equator_R'"
     assert status["step"] == "equator_R" and status["paused_for_s"] >= 0.6
     assert status["pid"] == proc.pid
+    listed = run_cli("runs", "--logs", str(tmp_path), "--json")
+    assert [r["status"] for r in json.loads(listed.stdout)] == ["paused"]
     out = run_cli("ctl", str(run_dir), "resume")
     assert out.returncode == 0, out.stderr
     assert "resumed" in out.stdout

@@ -362,3 +362,42 @@ print(heavy, "rerun" in sys.modules)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.split() == ["[]", "False"], out.stderr
     assert not any(tmp_path.iterdir())
+
+
+def test_run_control_lines_reach_the_recording(tmp_path: Path, rerun_env: dict[str, str]) -> None:
+    """A suspension, its clearing and a confirmation are lines of /log, at their step."""
+    from support import ROOT, run_cli
+
+    out = run_cli(
+        "run",
+        str(ROOT / "docs" / "examples" / "run_control.yaml"),
+        "--dry-run",
+        "--no-frames",
+        "--json",
+        "--logs",
+        str(tmp_path),
+        HOME=rerun_env["HOME"],
+    )
+    assert out.returncode == 0, out.stderr
+    rrd = Path(out.json()["run_dir"]) / "run.rrd"
+    assert_verifies(rerun_env, rrd)
+    lines = log_lines(rrd)
+    control = [
+        (level, text)
+        for level, text in lines
+        if text.split(":")[0] in ("suspended", "suspension_cleared", "confirmed")
+    ]
+    assert [(level, text.split(":")[0]) for level, text in control] == [
+        ("WARN", "suspended"),
+        ("INFO", "suspension_cleared"),
+        ("INFO", "confirmed"),
+    ]
+    assert control[0][1].startswith(
+        "suspended: suspended in step 'equator': watch 'focus_L.flags': warning flag FS set; motion stopped"
+    )
+    assert control[2][1] == "confirmed: step 'ready': sphere clear of the tube? yes (dry run)"
+    steps = {
+        text.split(":")[0]: step
+        for step, text in ((s, c.as_py()[0]) for s, c in cells(rrd, "/log", "TextLog:text"))
+    }
+    assert steps["suspended"] == 0 and steps["confirmed"] == 2  # logged at the step they belong to

@@ -392,7 +392,10 @@ def test_show_the_alignment(runs: Runs) -> None:
 
 def test_show_a_killed_run(runs: Runs) -> None:
     text = show_run(runs.logs / KILLED)
-    assert "\nstatus    incomplete (no summary.json: the run was killed, or is still running)\n" in text
+    assert (
+        "\nstatus    incomplete (no summary.json and no live process: the run was killed; `microalign repair` salvages it)\n"
+        in text
+    )
     assert "\nduration  1.25 s up to the last event\n" in text
     assert "\nrecipe    toy_killed (k.yaml)\n" in text and "\nmode      dry run\n" in text
     assert f"\nproblems:\n  {TORN}\n" in text

@@ -307,3 +307,80 @@ def test_one_emulate_command_serves_both_protocols_on_one_bench(emulate, tmp_pat
     )
     assert out.returncode == 0, out.stderr
     assert out.json()["steps"]["turn"]["angles_deg"] == pytest.approx([2.5, -1.5], abs=360 / 1536000)
+
+
+@pytest.mark.parametrize("answer", ["y", "n"])
+def test_confirm_shows_the_preflight_moves_and_waits_for_the_operator(
+    emulate, tmp_path: Path, answer
+) -> None:
+    """A real run at a terminal (a pseudo-terminal): pre-flight, then the confirm step shows the
+    move the pre-flight saw and waits; yes moves the controller, no aborts with nothing moved."""
+    import os
+    import pty
+    import select
+
+    emu = emulate("mp285", "--time-scale", "0")
+    port = emu.ports["mp285"]
+    x0, y0, z0 = position(port)
+    recipe = ROOT / "tests" / "fixtures" / "hardware" / "confirm_move.yaml"
+    master, slave = pty.openpty()
+    seen = ""
+    try:
+        proc = subprocess.Popen(
+            [
+                *(sys.executable, "-m", "microalign.engine.cli", "run", str(recipe), "--no-rrd"),
+                *("--set", f"vars.port={port}", "--logs", str(tmp_path)),
+            ],
+            stdin=slave,
+            stdout=slave,
+            stderr=slave,
+            env=cli_env(),
+            cwd=ROOT,
+        )
+        deadline = time.monotonic() + 120
+        typed = False
+        while proc.poll() is None and time.monotonic() < deadline:
+            ready, _, _ = select.select([master], [], [], 0.1)
+            if ready:
+                seen += os.read(master, 65536).decode(errors="replace")
+            if not typed and "[y/N] " in seen:
+                os.write(master, f"{answer}\n".encode())
+                typed = True
+        code = proc.wait(timeout=10)
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert "pre-flight: 1 moves on the simulated bench within the real devices' limits" in seen
+    assert "confirm: tube clear of the sphere?" in seen
+    assert "the next steps will make 1 move:" in seen
+    assert re.search(r"there +manipulator +move_to +\[", seen), seen
+    assert "Traceback" not in seen
+    (run_dir,) = tmp_path.iterdir()
+    if answer == "y":
+        assert code == 0, seen
+        summary = assert_record_whole(run_dir, "succeeded", {"manipulator"})
+        assert summary["steps"]["ready"]["answered_by"] == "terminal"
+        assert position(port) == pytest.approx((x0 + 100, y0, z0), abs=0.021)
+    else:
+        assert code == 130, seen
+        summary = assert_record_whole(run_dir, "aborted", {"manipulator"})
+        assert "the operator answered no (terminal)" in summary["error"]["message"]
+        assert position(port) == pytest.approx((x0, y0, z0), abs=0.021)
+
+
+def test_a_zaber_stall_under_emulation_suspends_the_run_and_the_turn_completes(tmp_path: Path) -> None:
+    """The real Zaber driver, an emulator backed by a fake whose first move stalls: the driver
+    sees FS on the wire, the watch reads it with `warnings`, the run waits it out and turns."""
+    watched = ROOT / "tests" / "fixtures" / "hardware" / "watched_turn.yaml"
+    out = run_cli("run", str(watched), "--emulate", "--no-rrd", "--logs", str(tmp_path), "--json")
+    assert out.returncode == 0, out.stderr
+    result = out.json()
+    assert result["truth"]["platform_angles_deg"] == pytest.approx([2.5, -1.5], abs=1e-3)
+    run_dir = Path(result["run_dir"])
+    events = read_events(run_dir)
+    (suspended,) = [e for e in events if e["event"] == "suspended"]
+    assert suspended["reason"] == "warning flag FS set" and suspended["stopped"] == ["platform"]
+    assert "fault flag FS" in suspended["error"]  # the driver's own error for an F* flag
+    (cleared,) = [e for e in events if e["event"] == "suspension_cleared"]
+    assert 0.45 <= cleared["suspended_s"] < 5
+    assert [e.get("attempt", 1) for e in events if e["event"] == "step_started"] == [1, 1]
