@@ -214,7 +214,10 @@ class StepContext:
         :class:`StepTimeout` if the step must stop now (a ``watch:`` condition that trips here
         unwinds the step, to run it again once the condition clears)."""
         if self._checkpoint is not None:
+            t0 = self.clock.monotonic()
             self._checkpoint()
+            if self._deadline is not None:  # time spent paused does not count against timeout_s
+                self._deadline += self.clock.monotonic() - t0
         if self._cancelled():
             raise RunAborted(f"step {self.step.id!r}: run aborted")
         if self._deadline is not None and self.clock.monotonic() > self._deadline:

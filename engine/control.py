@@ -215,9 +215,11 @@ class RunControl:
             {"at": where, "by": by, **fields, "state": self.hold_state()},
         )
         t0 = time.monotonic()
+        alarm = _stop_alarm()  # a step's timeout_s does not run while it is paused
         try:
             self._hold(where)
         finally:
+            _restart_alarm(alarm)
             held = time.monotonic() - t0
             self.stats.paused_s += held
             with self._cond:
@@ -348,3 +350,16 @@ class RunControl:
         out.update(self.describe())
         out["control"] = control
         return out
+
+
+def _stop_alarm() -> float:
+    """Stop the step's timeout timer (SIGALRM, main thread only); the time it had left."""
+    if threading.current_thread() is not threading.main_thread():
+        return 0.0
+    left, _ = signal.setitimer(signal.ITIMER_REAL, 0)
+    return left
+
+
+def _restart_alarm(left: float) -> None:
+    if left > 0:
+        signal.setitimer(signal.ITIMER_REAL, left)

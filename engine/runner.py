@@ -450,6 +450,7 @@ class Runner(RunDevices, RunPolicy):
             for key in ("recipe_file", "recipe_dir"):
                 summary[key] = before.get(key, summary[key])
             summary["started_wall"] = before.get("started_wall", summary["started_wall"])
+            summary["control"] = _add_control(before.get("control"), summary["control"])
             summary["duration_s"] = round(float(before.get("duration_s") or 0.0) + duration, 6)
             summary["resumed"] = [
                 *(before.get("resumed") or []),
@@ -470,6 +471,22 @@ class Runner(RunDevices, RunPolicy):
         self.record.event("run_finished", status=status, error=self.error)
         self.record.close()
         return summary
+
+
+def _add_control(before: Any, now: dict[str, Any]) -> dict[str, Any]:
+    """A resumed run's control tallies: the earlier parts' and this part's together."""
+    if not isinstance(before, dict):
+        return now
+    out = dict(now)
+    for key, value in now.items():
+        old = before.get(key)
+        if isinstance(value, (int, float)) and isinstance(old, (int, float)):
+            out[key] = round(old + value, 3)
+        elif isinstance(value, list) and isinstance(old, list):
+            out[key] = [*old, *value]
+        elif isinstance(value, dict) and isinstance(old, dict):
+            out[key] = {k: old.get(k, 0) + value.get(k, 0) for k in {*old, *value}}
+    return out
 
 
 def _read_text(path: str) -> str | None:

@@ -659,7 +659,9 @@ def show_run(run_dir: Path) -> str:
     recipe_file = s.get("recipe_file") or created.get("file")
     status = e.status
     if status == "incomplete":
-        status += " (no summary.json and no live process: the run was killed; `microalign repair` salvages it)"
+        status += (
+            " (no summary.json and no live process: the run was killed; `microalign repair` salvages it)"
+        )
     duration = _duration(e.duration_s) + (
         " up to the last event" if run.summary is None and e.duration_s else ""
     )

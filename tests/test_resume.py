@@ -96,6 +96,9 @@ def test_an_interrupted_run_resumes_into_the_same_record(interrupted, rerun_env)
         "reused_steps": len(reused),
     }
     assert after["started_wall"] == before["started_wall"]
+    # the run control's tallies cover both parts (the first part's pause, if it held, counts)
+    assert after["control"]["pauses"] == before["control"]["pauses"]
+    assert after["control"]["paused_s"] >= before["control"]["paused_s"]
     assert after["duration_s"] == pytest.approx(before["duration_s"] + resumed["duration_s"], abs=1e-5)
     new_events = events(run_dir)
     assert new_events[: len(old_events)] == old_events  # the record was appended to, not rewritten

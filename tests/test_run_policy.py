@@ -375,3 +375,35 @@ def test_confirm_at_a_terminal_shows_the_moves_to_come(tmp_path, plugins, answer
             "step 'ready' interrupted: the operator answered no (terminal) to 'tube clear of the sphere?'"
         )
         assert "nudge" not in summary["steps"]
+
+
+# ---------------------------------------------------------------------- pause and timeout_s
+def test_time_paused_inside_a_step_does_not_count_against_its_timeout(tmp_path, plugins) -> None:
+    import threading
+    import time
+
+    steps = """
+  - id: equator_L
+    use: focus
+    timeout_s: 1.5
+    with: {camera: cam_L, stage: focus_L, range_um: 30, max_frames: 8}
+"""
+    path = recipe(tmp_path, steps)
+    slow = "cam_L: {use: sim.camera, with: {camera: L, frame_time_s: 0.1}}"
+    path.write_text(path.read_text().replace("cam_L: {use: sim.camera, with: {camera: L, fault: null}}", slow))
+    control = RunControl(poll_s=0.02)
+
+    def operator() -> None:  # pause in the middle of the search, for longer than its timeout
+        time.sleep(0.4)
+        control.request_pause("test")
+        time.sleep(2.0)
+        control.resume("test")
+
+    thread = threading.Thread(target=operator)
+    thread.start()
+    summary, events = run(path, plugins, control=control)
+    thread.join()
+    assert summary["status"] == "succeeded", summary["error"]
+    (paused,) = of(events, "paused")
+    assert paused["at"] == "in step 'equator_L'"
+    assert summary["control"]["paused_s"] >= 1.5
