@@ -8,12 +8,9 @@ rerun only inside the recorder). ``microalign --help`` imports none of them.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
-import signal
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -269,487 +266,35 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _plugins(extra: list[str]) -> Any:
+def plugins_for(extra: list[str]) -> Any:
     from microalign.engine.plugins import load_plugins
 
     return load_plugins(extra)
 
 
-def cmd_validate(args: argparse.Namespace) -> int:
-    from microalign.engine.diagnostics import RecipeError
-    from microalign.engine.load import load_recipe
-
-    plugins = _plugins(args.plugin)
-    bad = 0
-    for path in args.recipes:
-        try:
-            c = load_recipe(path, plugins.registry, args.sets)
-            if c.calibration is not None:
-                plugins.pm.hook.microalign_check_calibration(path=c.calibration)
-        except RecipeError as exc:
-            bad += 1
-            print(exc, file=sys.stderr)
-            continue
-        if args.deep:
-            from microalign.engine.preflight import preflight
-
-            report = preflight(c, plugins, Path(path).resolve().parent)
-            if report.violation or report.problem:
-                bad += 1
-                what = "a move breaks a limit" if report.violation else "the dry run failed"
-                print(f"{path}: pre-flight: {what}: {report.violation or report.problem}", file=sys.stderr)
-                continue
-            for note in report.notes:
-                print(f"{path}: pre-flight: note: {note}", file=sys.stderr)
-            print(
-                f"{path}: ok ({len(c.ids)} steps, {len(c.recipe.devices)} devices; pre-flight: {len(report.plan)} moves within limits)"
-            )
-            continue
-        print(f"{path}: ok ({len(c.ids)} steps, {len(c.recipe.devices)} devices)")
-    return EXIT_USAGE if bad else EXIT_OK
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    from microalign.engine.console import Console, print_result
-    from microalign.engine.control import RunControl, Terminal
-    from microalign.engine.load import load_recipe
-    from microalign.engine.observe import Observers
-    from microalign.engine.run import RecordingOptions
-    from microalign.engine.run_policy import refuse_unanswerable
-    from microalign.engine.runner import Runner
-
-    plugins = _plugins(args.plugin)
-    resume = None
-    if args.resume is not None:
-        compiled, resume, recipe_dir = _resumed(args, plugins)
-        args.dry_run, args.emulate = (
-            bool(resume.previous.get("dry_run")),
-            bool(resume.previous.get("emulated")),
-        )
-    elif args.recipe is None:
-        raise UsageError("run: give a recipe file, or --resume RUN_DIR")
-    else:
-        compiled = load_recipe(args.recipe, plugins.registry, args.sets)
-        recipe_dir = args.recipe.resolve().parent
-    if compiled.calibration is not None:  # a broken file is refused before any device opens
-        plugins.pm.hook.microalign_check_calibration(path=compiled.calibration)
-    if args.plan and not args.emulate:
-        args.dry_run = True
-    dry_run = args.dry_run or args.emulate
-    control = RunControl(
-        pause_on_sigint=True,
-        terminal=Terminal() if Terminal.attached() else None,
-        assume_yes=args.yes,
-        serve=True,
-    )
-    refuse_unanswerable(compiled, dry_run, control)  # before the pre-flight opens anything
-    report = _preflight(args, compiled, plugins, recipe_dir) if resume is None else None
-    logs = args.logs or Path(os.environ.get("MICROALIGN_LOGS", "logs"))
-    console = None
-    if not args.json:
-        console = Console()
-        plugins.pm.register(console, name="microalign.console")
-    recording = RecordingOptions(
-        not args.no_rrd, args.viewer, args.connect, args.image_codec, not args.no_frames
-    )
-    runner = Runner(
-        compiled,
-        Observers(plugins.pm),
-        dry_run=dry_run,
-        emulate=args.emulate,
-        logs_dir=logs,
-        recording=recording,
-        recipe_dir=recipe_dir,
-        resume=resume,
-        limits=report.limits if report is not None else {},
-        control=control,
-        plan_ahead=(report.plan, report.asked) if report is not None else None,
-    )
-    result = runner.run()
-    s = result.summary
-    if args.json:
-        keys = ("run_dir", "status", "outputs", "steps", "truth", "error")
-        out = {k: s[k] for k in keys if k in s}
-        print(json.dumps(out | ({"plan": runner.plan} if args.plan else {})))
-    else:
-        if args.plan:
-            from microalign.engine.preflight import format_plan
-
-            print(format_plan(runner.plan))
-        print_result(s, sys.stdout)
-    return {"succeeded": EXIT_OK, "aborted": EXIT_ABORTED}.get(result.status, EXIT_FAILED)
-
-
-def _preflight(args: argparse.Namespace, compiled: Any, plugins: Any, recipe_dir: Path) -> Any:
-    """A real run's pre-flight (see engine/preflight.py): refuse the run on a violation; return
-    the report (None when there is none): the real devices' limits, which the real run checks
-    on every move too, and the plan that ``confirm`` steps show."""
-    from microalign.engine.errors import MicroalignError
-    from microalign.engine.preflight import needs_preflight, preflight
-
-    if args.dry_run or args.emulate or args.no_preflight or not needs_preflight(compiled):
-        return None
-    missing = [n for n, s in compiled.recipe.devices.items() if s.use and n not in compiled.devices["fake"]]
-    if missing:
-        print(
-            "warning: pre-flight skipped: device(s) " + ", ".join(map(repr, missing)) + " have no 'fake:'",
-            file=sys.stderr,
-        )
-        return None
-    report = preflight(compiled, plugins, recipe_dir)
-    if report.violation:
-        raise MicroalignError(
-            f"pre-flight on the simulated bench: {report.violation}. No device was opened "
-            "(--no-preflight skips this check)"
-        )
-    for note in report.notes:
-        print(f"warning: pre-flight: {note}", file=sys.stderr)
-    if report.problem:
-        print(
-            f"warning: pre-flight: the dry run failed ({report.problem}); the moves after it are unchecked",
-            file=sys.stderr,
-        )
-    else:
-        print(
-            f"pre-flight: {len(report.plan)} moves on the simulated bench within the real devices' limits",
-            file=sys.stderr,
-        )
-    return report
+def logs_dir(args: argparse.Namespace) -> Path:
+    return Path(args.logs or os.environ.get("MICROALIGN_LOGS", "logs"))
 
 
 class UsageError(Exception):
     """The command line is wrong: the message says how."""
 
 
-def _resumed(args: argparse.Namespace, plugins: Any) -> tuple[Any, Any, Path]:
-    """The run to resume: its recipe as recorded, compiled as the original was (relative paths
-    from the original recipe's folder), and where it continues."""
-    from microalign.engine.check import check
-    from microalign.engine.errors import MicroalignError
-    from microalign.engine.load import apply_override
-    from microalign.engine.resume import plan_resume, resumable
-    from microalign.engine.source import load_file
-
-    run_dir: Path = args.resume
-    if args.recipe is not None or args.dry_run or args.emulate:
-        raise UsageError(
-            "run --resume: the run's own recipe and mode are used; give no recipe, --dry-run or --emulate"
-        )
-    resolved = run_dir / "recipe.resolved.yaml"
-    if not resolved.is_file():
-        raise MicroalignError(f"{run_dir}: not a run folder (no recipe.resolved.yaml)")
-    previous = resumable(run_dir)
-    recipe_dir = Path(str(previous.get("recipe_dir") or run_dir))
-    if not recipe_dir.is_dir():
-        raise MicroalignError(
-            f"{run_dir}: the recipe's folder {recipe_dir} is gone: its relative paths (calibration) cannot be found"
-        )
-    src = load_file(resolved, lenient=True)
-    for text in args.sets:
-        apply_override(src, text)
-    compiled = check(src, plugins.registry, recipe_dir)
-    return compiled, plan_resume(run_dir, compiled), recipe_dir
-
-
-def cmd_plugins(args: argparse.Namespace) -> int:
-    from microalign.engine.reference import describe_plugins, format_plugins, markdown_reference
-
-    if args.markdown:
-        print(markdown_reference(_plugins(args.plugin).registry), end="")
-        return EXIT_OK
-    info = describe_plugins(_plugins(args.plugin).registry)
-    print(json.dumps(info, indent=2) if args.json else format_plugins(info))
-    return EXIT_OK
-
-
-def cmd_schema(args: argparse.Namespace) -> int:
-    from microalign.engine.reference import recipe_schema
-
-    print(json.dumps(recipe_schema(_plugins(args.plugin).registry), indent=2))
-    return EXIT_OK
-
-
-def cmd_replay(args: argparse.Namespace) -> int:
-    from microalign.engine.errors import MicroalignError
-    from microalign.engine.viewer import open_viewer, serve_web
-
-    if args.reexecute:
-        return _reexecute(args)
-    rrd = args.run_dir / "run.rrd" if args.run_dir.is_dir() else args.run_dir
-    if not rrd.is_file():
-        raise MicroalignError(f"{args.run_dir}: no recording (run.rrd) found")
-    if not args.web:
-        return open_viewer(rrd)
-
-    def terminate(_sig: int, _frame: Any) -> None:
-        raise KeyboardInterrupt  # leave the with-block: the viewer and the file server stop
-
-    signal.signal(signal.SIGTERM, terminate)
-    with serve_web(rrd, args.web_port, args.data_port) as server:
-        server.wait_ready(30.0)
-        print(server.url, flush=True)
-        print("serving; press Ctrl-C to stop", file=sys.stderr, flush=True)
-        try:
-            while True:
-                time.sleep(3600)
-        except KeyboardInterrupt:
-            pass
-    return EXIT_OK
-
-
-def _reexecute(args: argparse.Namespace) -> int:
-    from microalign.engine.console import Console
-    from microalign.engine.errors import MicroalignError
-    from microalign.engine.reexecute import reexecute
-
-    if not (args.run_dir / "summary.json").is_file() and not (args.run_dir / "events.jsonl").is_file():
-        raise MicroalignError(f"{args.run_dir}: not a run folder (no summary.json, no events.jsonl)")
-    plugins = _plugins(args.plugin)
-    if not args.json:
-        plugins.pm.register(Console(), name="microalign.console")
-    outcome = reexecute(args.run_dir, plugins, recipe=args.recipe, sets=args.sets, logs_dir=args.logs)
-    if args.json:
-        print(json.dumps(outcome.as_json(), default=str))
-    else:
-        print(f"re-executed {args.run_dir} on its frames: {outcome.status}; new record: {outcome.run_dir}")
-        print(
-            f"  {outcome.frames} frames served; largest distance to a recorded state: "
-            f"{outcome.max_distance:.6g} (um or deg)"
-        )
-        if outcome.error:
-            print(f"  error: {outcome.error}")
-        if outcome.differences:
-            print(f"  {len(outcome.differences)} of {outcome.compared} values differ:")
-            for path, old, new in outcome.differences:
-                print(f"    {path}: {old!r} -> {new!r}")
-        elif outcome.status == "succeeded":
-            print(f"  outputs identical ({outcome.compared} values compared)")
-    return EXIT_OK if outcome.status == "succeeded" else EXIT_FAILED
-
-
-def _logs(args: argparse.Namespace) -> Path:
-    return Path(args.logs or os.environ.get("MICROALIGN_LOGS", "logs"))
-
-
-def cmd_runs(args: argparse.Namespace) -> int:
-    import shutil
-
-    from microalign.engine.runs import find_runs, format_runs, runs_json, select_runs
-
-    logs = _logs(args)
-    entries = select_runs(find_runs(logs), recipe=args.recipe, status=args.status, limit=args.n)
-    if args.json:
-        print(json.dumps(runs_json(entries), indent=2))
-    else:
-        width = shutil.get_terminal_size().columns if sys.stdout.isatty() else None
-        print(format_runs(entries, width=width, logs_dir=logs, recipe=args.recipe, status=args.status))
-    return EXIT_OK
-
-
-def cmd_show(args: argparse.Namespace) -> int:
-    from microalign.engine.runs import resolve_run, show_json, show_run
-
-    run_dir = resolve_run(args.run, _logs(args))
-    print(json.dumps(show_json(run_dir), indent=2) if args.json else show_run(run_dir))
-    return EXIT_OK
-
-
-def cmd_repair(args: argparse.Namespace) -> int:
-    from microalign.engine.repair import repair_run
-
-    report = repair_run(args.run_dir, force=args.force)
-    if args.json:
-        print(json.dumps(report.as_json()))
-        return EXIT_OK
-    print(f"{args.run_dir}: marked killed")
-    running = f"; it was running step {report.running!r}" if report.running else ""
-    print(f"  {report.events} events kept, {report.steps_finished} step executions finished{running}")
-    print(f"  {report.frames} frames kept; recording: {report.recording}")
-    for action in report.actions:
-        print(f"  {action}")
-    return EXIT_OK
-
-
-def cmd_emulate(args: argparse.Namespace) -> int:
-    from microalign.engine.context import EmulatorOptions
-    from microalign.engine.errors import MicroalignError
-
-    plugins = _plugins(args.plugin)
-    known: dict[str, tuple[str, Any]] = {}
-    plugins.pm.hook.microalign_register_emulators(
-        register=lambda name, description, start: known.setdefault(name, (description, start))
-    )
-    unknown = [n for n in args.protocols if n not in known]
-    if unknown:
-        print(f"error: no emulator {unknown[0]!r}; known: {', '.join(sorted(known))}", file=sys.stderr)
-        return EXIT_USAGE
-    faults: dict[str, list[str]] = {}
-    for text in args.fault:
-        name, sep, fault = text.partition(":")
-        if not sep or name not in args.protocols:
-            print(
-                f"error: --fault {text!r}: write NAME:FAULT with NAME one of {args.protocols}",
-                file=sys.stderr,
-            )
-            return EXIT_USAGE
-        faults.setdefault(name, []).append(fault)
-    shared: dict[str, Any] = {}
-    served: dict[str, Any] = {}
-    stop = {"now": False}
-
-    def request_stop(signum: int, frame: object) -> None:
-        stop["now"] = True
-
-    signal.signal(signal.SIGTERM, request_stop)
-    try:
-        for name in dict.fromkeys(args.protocols):
-            options = EmulatorOptions(
-                tuple(faults.get(name, ())), args.seed, not args.not_homed, args.time_scale, shared
-            )
-            try:
-                served[name] = known[name][1](options)
-            except (ValueError, MicroalignError) as exc:
-                print(f"error: {name}: {exc}", file=sys.stderr)
-                return EXIT_USAGE
-        ports = {name: s.path for name, s in served.items()}
-        if args.json:
-            print(json.dumps(ports), flush=True)
-        else:
-            for name, path in ports.items():
-                print(f"{name}: {path}", flush=True)
-            print("serving until Ctrl-C", file=sys.stderr, flush=True)
-        while not stop["now"] and not all(_hung_up(s) for s in served.values()):
-            time.sleep(0.1)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        for s in served.values():
-            s.close()
-    return EXIT_OK
-
-
-def cmd_ctl(args: argparse.Namespace) -> int:
-    from microalign.engine.ctl import request
-    from microalign.engine.runs import resolve_run
-
-    run_dir = resolve_run(args.run, _logs(args))
-    reply = request(run_dir, args.action)
-    if reply.get("ok") and args.action == "pause" and reply.get("state") == "pausing":
-        deadline = time.monotonic() + args.wait
-        while reply.get("state") == "pausing" and time.monotonic() < deadline:
-            time.sleep(0.1)
-            reply = request(run_dir, "status")
-    if args.json:
-        print(json.dumps(reply))
-    elif not reply.get("ok"):
-        print(f"error: {run_dir}: {reply.get('error')}", file=sys.stderr)
-    else:
-        print(_ctl_line(args.action, reply))
-    if not reply.get("ok"):
-        return EXIT_FAILED
-    if args.action == "pause" and reply.get("state") != "paused":
-        if not args.json:
-            print(
-                f"error: the run did not reach a safe point within {args.wait:g} s (it will pause there)",
-                file=sys.stderr,
-            )
-        return EXIT_FAILED
-    return EXIT_OK
-
-
-def _ctl_line(action: str, reply: dict[str, Any]) -> str:
-    state = reply.get("state")
-    where = f" {reply['paused_at']}" if state == "paused" and reply.get("paused_at") else ""
-    step = f" (step {reply['step']!r}, seq {reply['seq']})" if reply.get("step") and not where else ""
-    control = reply.get("control") or {}
-    tallies = (
-        f"; {control.get('pauses', 0)} pause(s) {control.get('paused_s', 0):.1f} s, "
-        f"{control.get('retries', 0)} retry(ies), {control.get('suspensions', 0)} suspension(s)"
-    )
-    head = {"pause": "paused", "resume": "resumed", "abort": "aborting"}.get(action, str(state))
-    if action == "status":
-        head = str(state)
-    return f"{reply.get('run_id', '')}: {head}{where}{step}{tallies if action == 'status' else ''}"
-
-
-def _hung_up(served: Any) -> bool:
-    """Whether an emulator has closed its port (a ``hangup`` fault): then there is no more to serve."""
-    event = getattr(served, "hung_up", None)
-    return bool(event is not None and event.is_set())
-
-
-def cmd_new(args: argparse.Namespace) -> int:
-    import re
-
-    from microalign.engine.errors import MicroalignError
-    from microalign.engine.templates import recipe_template
-
-    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_.-]*", args.name):
-        raise MicroalignError(
-            f"{args.name!r} is not a usable recipe name: start with a letter; letters, digits, _ . - only"
-        )
-    path = args.dir / f"{args.name}.yaml"
-    if path.exists():
-        raise MicroalignError(f"{path} exists already; not overwritten (choose another name or delete it)")
-    args.dir.mkdir(parents=True, exist_ok=True)
-    path.write_text(recipe_template(args.name), encoding="utf-8")
-    print(f"wrote {path}: try `microalign validate {path}` and `microalign run {path} --dry-run`")
-    return EXIT_OK
-
-
-ANALYZE_STEP = "error_budget"
-"""The step type `analyze` runs on its own: the engine knows it only by this name."""
-
-
-def cmd_analyze(args: argparse.Namespace) -> int:
-    from microalign.engine.errors import MicroalignError
-    from microalign.engine.standalone import run_alone
-
-    cameras: dict[str, dict[str, list[float]]] = {}
-    for text in args.vector:
-        name, _, rest = text.partition("=")
-        try:
-            du, dv = (float(x) for x in rest.split(","))
-        except ValueError:
-            raise MicroalignError(f"--vector {text!r}: expected CAM=DU,DV, such as L=16,-623") from None
-        cameras[name.strip()] = {"image_vector_px": [du, dv]}
-    params: dict[str, Any] = {"e_px": args.e_px, "sigma_px": args.sigma_px, "samples": args.samples}
-    params["as_written"] = args.as_written
-    if cameras:
-        params["cameras"] = cameras
-    if args.axis_sigma_deg is not None:
-        params["axis_sigma_deg"] = args.axis_sigma_deg
-    if args.scale_sigma_pct is not None:
-        params["scale_sigma_pct"] = args.scale_sigma_pct
-    calibration = args.calibration.resolve()
-    if not calibration.is_file():
-        raise MicroalignError(f"calibration file {args.calibration} not found (give --calibration FILE)")
-    outputs, log = run_alone(_plugins(args.plugin).registry, ANALYZE_STEP, params, calibration)
-    if args.json:
-        print(json.dumps(outputs))
-        return EXIT_OK
-    for line in log:
-        print(line, file=sys.stderr)
-    width = max(len(k) for k in outputs)
-    for key, value in outputs.items():
-        print(f"{key:{width}}  {value:.4f}" if isinstance(value, float) else f"{key:{width}}  {value}")
-    return EXIT_OK
-
-
 COMMANDS = {
-    "runs": cmd_runs,
-    "repair": cmd_repair,
-    "show": cmd_show,
-    "emulate": cmd_emulate,
-    "run": cmd_run,
-    "validate": cmd_validate,
-    "plugins": cmd_plugins,
-    "schema": cmd_schema,
-    "replay": cmd_replay,
-    "ctl": cmd_ctl,
-    "analyze": cmd_analyze,
-    "new": cmd_new,
+    "validate": "microalign.engine.cli_run",
+    "run": "microalign.engine.cli_run",
+    "ctl": "microalign.engine.cli_run",
+    "replay": "microalign.engine.cli_records",
+    "runs": "microalign.engine.cli_records",
+    "show": "microalign.engine.cli_records",
+    "repair": "microalign.engine.cli_records",
+    "plugins": "microalign.engine.cli_tools",
+    "schema": "microalign.engine.cli_tools",
+    "emulate": "microalign.engine.cli_tools",
+    "new": "microalign.engine.cli_tools",
+    "analyze": "microalign.engine.cli_tools",
 }
+"""Each command's module (imported when the command runs: ``--help`` imports none of them)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -757,7 +302,10 @@ def main(argv: list[str] | None = None) -> int:
     # plugins report through logging (the recorder: "no display", "viewer unreachable")
     logging.basicConfig(level=logging.WARNING, format="warning: %(message)s", stream=sys.stderr)
     try:
-        return int(COMMANDS[args.command](args))
+        import importlib
+
+        module = importlib.import_module(COMMANDS[args.command])
+        return int(getattr(module, "cmd_" + args.command)(args))
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_ABORTED

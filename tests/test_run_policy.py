@@ -390,7 +390,9 @@ def test_time_paused_inside_a_step_does_not_count_against_its_timeout(tmp_path, 
 """
     path = recipe(tmp_path, steps)
     slow = "cam_L: {use: sim.camera, with: {camera: L, frame_time_s: 0.1}}"
-    path.write_text(path.read_text().replace("cam_L: {use: sim.camera, with: {camera: L, fault: null}}", slow))
+    path.write_text(
+        path.read_text().replace("cam_L: {use: sim.camera, with: {camera: L, fault: null}}", slow)
+    )
     control = RunControl(poll_s=0.02)
 
     def operator() -> None:  # pause in the middle of the search, for longer than its timeout

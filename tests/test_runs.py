@@ -263,7 +263,7 @@ def test_select_by_recipe_status_and_limit(runs: Runs) -> None:
     with pytest.raises(MicroalignError) as exc:
         select_runs(entries, status="ok")
     assert str(exc.value) == (
-        "--status 'ok': not a run status; one of succeeded, failed, aborted, killed, incomplete, unreadable"
+        "--status 'ok': not a run status; one of succeeded, failed, aborted, killed, running, paused, incomplete, unreadable"
     )
     with pytest.raises(MicroalignError, match=r"^-n -1: give a count of runs, 0 or more$"):
         select_runs(entries, limit=-1)
