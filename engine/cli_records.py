@@ -91,7 +91,8 @@ def cmd_runs(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from microalign.engine.runs import resolve_run, show_json, show_run
+    from microalign.engine.runs import resolve_run
+    from microalign.engine.show import show_json, show_run
 
     run_dir = resolve_run(args.run, logs_dir(args))
     print(json.dumps(show_json(run_dir), indent=2) if args.json else show_run(run_dir))

@@ -23,9 +23,8 @@ from microalign.engine.runs import (
     run_folder,
     runs_json,
     select_runs,
-    show_json,
-    show_run,
 )
+from microalign.engine.show import show_json, show_run
 
 TOY = """
     name: toy_fails
