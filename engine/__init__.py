@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from microalign.engine.clock import Clock, FakeClock, RealClock
     from microalign.engine.context import (
+        Answer,
         DeviceContext,
         EmulationContext,
         EmulatorOptions,
@@ -41,7 +42,14 @@ if TYPE_CHECKING:
 
 _EXPORTS = {
     "clock": ("Clock", "FakeClock", "RealClock"),
-    "context": ("DeviceContext", "EmulationContext", "EmulatorOptions", "StepContext", "StepLogger"),
+    "context": (
+        "Answer",
+        "DeviceContext",
+        "EmulationContext",
+        "EmulatorOptions",
+        "StepContext",
+        "StepLogger",
+    ),
     "diagnostics": ("Problem", "RecipeError"),
     "errors": (
         "DeviceError",
@@ -61,6 +69,7 @@ _EXPORTS = {
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 
 __all__ = [
+    "Answer",
     "Clock",
     "DeviceContext",
     "DeviceError",
