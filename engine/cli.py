@@ -12,9 +12,8 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_ABORTED = 0, 1, 2, 130
+from microalign.engine.cli_common import EXIT_ABORTED, EXIT_FAILED, EXIT_OK, EXIT_USAGE, UsageError
 
 
 def _sets(parser: argparse.ArgumentParser, help: str) -> None:
@@ -264,20 +263,6 @@ def _parser() -> argparse.ArgumentParser:
     )
     an.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     return p
-
-
-def plugins_for(extra: list[str]) -> Any:
-    from microalign.engine.plugins import load_plugins
-
-    return load_plugins(extra)
-
-
-def logs_dir(args: argparse.Namespace) -> Path:
-    return Path(args.logs or os.environ.get("MICROALIGN_LOGS", "logs"))
-
-
-class UsageError(Exception):
-    """The command line is wrong: the message says how."""
 
 
 COMMANDS = {

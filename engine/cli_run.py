@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from microalign.engine.cli import (
+from microalign.engine.cli_common import (
     EXIT_ABORTED,
     EXIT_FAILED,
     EXIT_OK,

@@ -9,7 +9,7 @@ import sys
 import time
 from typing import Any
 
-from microalign.engine.cli import (
+from microalign.engine.cli_common import (
     EXIT_OK,
     EXIT_USAGE,
     plugins_for,
