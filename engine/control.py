@@ -122,6 +122,7 @@ class RunControl:
         pause_on_sigint: bool = False,
         terminal: Terminal | None = None,
         assume_yes: bool = False,
+        yes_by: str = "--yes",
         serve: bool = False,
         poll_s: float = 0.1,
     ) -> None:
@@ -129,7 +130,8 @@ class RunControl:
         """Ctrl-C pauses (a second one aborts); otherwise Ctrl-C aborts at once."""
         self.terminal = terminal
         self.assume_yes = assume_yes
-        """``--yes``: every ``confirm`` is answered yes."""
+        """``--yes``: every ``confirm`` is answered yes (the record says by ``yes_by``)."""
+        self.yes_by = yes_by
         self.serve = serve
         """Serve ``RUN_DIR/control.sock`` for ``microalign ctl``."""
         self.poll_s = poll_s
@@ -269,7 +271,7 @@ class RunControl:
         if dry_run:
             return True, "dry run"
         if self.assume_yes:
-            return True, "--yes"
+            return True, self.yes_by
         term = self.terminal
         if term is None or term.closed:
             raise MicroalignError("there is no terminal to answer; give --yes to answer yes")

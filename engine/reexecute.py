@@ -18,11 +18,13 @@ from pathlib import Path
 from typing import Any
 
 from microalign.engine.check import check
+from microalign.engine.control import RunControl
 from microalign.engine.errors import MicroalignError
 from microalign.engine.load import apply_override
 from microalign.engine.observe import Observers
 from microalign.engine.plugins import Plugins
 from microalign.engine.run import RecordingOptions
+from microalign.engine.run_policy import all_steps
 from microalign.engine.runner import Runner
 from microalign.engine.source import load_file
 
@@ -77,14 +79,20 @@ def _same(a: Any, b: Any) -> bool:
     return bool(a == b)
 
 
-def compare_outputs(old: Mapping[str, Any], new: Mapping[str, Any]) -> tuple[int, list[tuple[str, Any, Any]]]:
-    """Compare two summaries' ``outputs`` and ``steps`` value for value."""
+def compare_outputs(
+    old: Mapping[str, Any], new: Mapping[str, Any], skip: Iterable[str] = ()
+) -> tuple[int, list[tuple[str, Any, Any]]]:
+    """Compare two summaries' ``outputs`` and ``steps`` value for value (leaving out the steps
+    in ``skip``: a ``confirm``'s outputs say who answered, not what was measured)."""
     differences: list[tuple[str, Any, Any]] = []
     compared = 0
+    skipped = tuple(f"steps.{s}." for s in skip)
     for section in ("outputs", "steps"):
         a = dict(_leaves(old.get(section) or {}, section))
         b = dict(_leaves(new.get(section) or {}, section))
         for path in sorted(a.keys() | b.keys()):
+            if path.startswith(skipped):
+                continue
             compared += 1
             if path not in a or path not in b or not _same(a[path], b[path]):
                 differences.append((path, a.get(path, "(absent)"), b.get(path, "(absent)")))
@@ -151,6 +159,8 @@ def reexecute(
     if (frames_dir / "calibration.yaml").is_file():
         src.data["calibration"] = str(frames_dir / "calibration.yaml")
         src.overrides[("calibration",)] = "the run's calibration"
+    if src.data.pop("watch", None) is not None:  # recorded frames do not fault: nothing to watch
+        src.overrides[("watch",)] = "no watch: the recorded frames do not fault"
     original = Path(str(old.get("recipe_file", "")))
     recipe_dir = recipe.resolve().parent if recipe else original.parent if original.is_file() else run_dir
     compiled = check(src, plugins.registry, recipe_dir)
@@ -161,10 +171,12 @@ def reexecute(
         logs_dir=logs_dir or run_dir.parent,
         recording=recording or RecordingOptions(),
         recipe_dir=recipe_dir,
+        control=RunControl(assume_yes=True, yes_by="replay"),  # nothing moves: confirm says yes
     )
     result = runner.run()
     new = result.summary
-    compared, differences = compare_outputs(old, new)
+    asking = {s.id for s in all_steps(compiled.steps) if s.kind.asks_operator}
+    compared, differences = compare_outputs(old, new, skip=asking)
     frames, worst = _served(result.run_dir / "frames" / "frames.jsonl")
     error = (new.get("error") or {}).get("message")
     outcome = Reexecution(result.run_dir, result.status, differences, compared, frames, worst, error)

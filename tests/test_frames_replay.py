@@ -134,6 +134,32 @@ def test_a_changed_recipe_is_diffed_and_its_distance_reported(aligned: Path, tmp
     assert "values differ:" in out.stdout and "outputs.final_angle_deg: " in out.stdout
 
 
+def test_a_watched_and_confirmed_run_reexecutes_identically(tmp_path: Path) -> None:
+    """The run control does not get in a replay's way: the watch is left out (recorded frames
+    do not fault), a confirm is answered yes (nothing moves) and its outputs are not compared."""
+    example = ROOT / "docs" / "examples" / "run_control.yaml"
+    first = run_cli(
+        "run",
+        str(example),
+        "--dry-run",
+        "--no-rrd",
+        "--json",
+        "--logs",
+        str(tmp_path / "a"),
+        "--set",
+        "devices.focus_L.with.fault=null",
+    )
+    assert first.returncode == 0, first.stderr
+    run_dir = Path(first.json()["run_dir"])
+    out = run_cli("replay", str(run_dir), "--reexecute", "--logs", str(tmp_path / "b"), "--json", timeout=300)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.splitlines()[-1])
+    assert report["identical"] is True and report["differences"] == []
+    new = json.loads((Path(report["run_dir"]) / "summary.json").read_text())
+    assert new["steps"]["ready"]["answered_by"] == "replay"
+    assert new["outputs"] == first.json()["outputs"]
+
+
 def test_reexecution_refuses_a_run_without_frames(tmp_path: Path) -> None:
     recipe = tmp_path / "snapshots.yaml"
     recipe.write_text(SNAPSHOTS)
