@@ -1,6 +1,11 @@
 """Run control figures: what a safe point costs, a ``ctl`` round trip over the socket, how soon
 a pause takes hold, and whether many pause/resume cycles change any output.
 
+The pause latency (request to held) is bounded by the longest stretch between two safe points:
+one camera frame (0.05 s here) plus the longest piece of pure vision code, the hole-rim fit over
+a whole focus stack (about 0.2-0.3 s on a loaded 2-core machine). Its target, 500 ms, is what
+an operator reaching for a pause should wait at most.
+
 The cycles run the whole alignment as ``microalign run --dry-run`` in its own process, paused
 through its control socket every ~0.3 s (wherever it is: between steps or inside one) and
 resumed 0.1 s later; its outputs, every step's outputs and the bench's final state are compared

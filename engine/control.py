@@ -158,7 +158,15 @@ class RunControl:
 
     @property
     def aborting(self) -> bool:
-        return self.state == "aborting"
+        """Whether the run is aborting (read without the lock: a string read is atomic, and a
+        request seen a safe point late is seen at the next)."""
+        return self._state == "aborting"
+
+    @property
+    def quiet(self) -> bool:
+        """Nothing asked of the run: it is running and neither pausing nor aborting (lock-free,
+        as ``aborting``): the cost of a safe point when nobody asks anything."""
+        return self._state == "running"
 
     @property
     def abort_reason(self) -> str:
@@ -202,6 +210,8 @@ class RunControl:
     # ------------------------------------------------------------------ the run's side
     def checkpoint(self, where: str, **fields: Any) -> None:
         """A safe point: raise :class:`RunAborted` if aborting; hold here while paused."""
+        if self._state == "running":  # the fast path, lock-free (see `quiet`)
+            return
         with self._cond:
             if self._state == "aborting":
                 raise RunAborted(f"run aborted ({self._abort_by})")

@@ -138,7 +138,8 @@ class RunPolicy:
     # ------------------------------------------------------------------ run control
     def safe_point(self, info: StepInfo) -> None:
         """Inside a step (``check_cancelled()``): hold while paused; suspend on a watch."""
-        self.control.checkpoint(f"in step {info.id!r}", step=info.id, seq=info.seq)
+        if not self.control.quiet:
+            self.control.checkpoint(f"in step {info.id!r}", step=info.id, seq=info.seq)
         if self.watcher:
             trip = self.watcher.tripped()
             if trip is not None:

@@ -191,6 +191,10 @@ class Runner(RunDevices, RunPolicy):
                     summary = self.finish(status, truth_initial, time.perf_counter() - t0, started)
         return RunResult(run_dir, summary["status"], summary)
 
+    def cancelled(self) -> bool:
+        """Whether the running step must stop (SIGTERM, ``ctl abort``, a second Ctrl-C)."""
+        return self.aborted or self.control.aborting
+
     def abort(self) -> None:
         """Ask the running step to stop at its next ``check_cancelled()``."""
         self.aborted = True
@@ -272,7 +276,8 @@ class Runner(RunDevices, RunPolicy):
             return
         params = step.static_params if step.static_params is not None else self.params(step)
         self.current = info
-        self.control.checkpoint(f"before step {step.id!r}", step=step.id, seq=info.seq)
+        if not self.control.quiet:
+            self.control.checkpoint(f"before step {step.id!r}", step=step.id, seq=info.seq)
         trip = self.watcher.tripped() if self.watcher else None
         if trip is not None:
             self.suspend(trip, step, info, interrupted=False)
@@ -305,6 +310,7 @@ class Runner(RunDevices, RunPolicy):
 
     def attempt(self, step: CompiledStep, info: StepInfo, params: BaseModel, attempt: int) -> BaseModel:
         """Run the step once; its outputs, or the exception it raised."""
+        asks = step.kind.asks_operator
         deadline = self.clock.monotonic() + step.timeout_s if step.timeout_s else None
         ctx = StepContext(
             info,
@@ -314,13 +320,13 @@ class Runner(RunDevices, RunPolicy):
             self.recipe_dir,
             self.c.calibration,
             deadline,
-            lambda: self.aborted or self.control.aborting,
+            self.cancelled,
             self.info.run_dir,
             (lambda camera, frame: self.frame_grabbed(info, camera, frame)) if self.keep_frames else None,
             lambda device, command, target: self.moved(info, device, command, target),
             checkpoint=lambda: self.safe_point(info),
-            ask=lambda question, details: self.ask(info, question, details),
-            upcoming=lambda: self.upcoming(info),
+            ask=(lambda question, details: self.ask(info, question, details)) if asks else None,
+            upcoming=(lambda: self.upcoming(info)) if asks else None,
         )
         extra = {"attempt": attempt} if attempt > 1 else {}
         self.record.event(

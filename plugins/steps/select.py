@@ -265,6 +265,7 @@ def _tube(ctx: StepContext, params: SelectParams, stack: _Stack, scale: Pixel, l
             failures.append(f"{at:.1f} um: {exc}")
 
     for image, at in zip(stack.frames, stack.positions, strict=True):
+        ctx.check_cancelled()  # a safe point per frame searched (a pause holds here)
         detect(image, at)
     # Too few frames with a sharp stretch in view: sweep on beyond both ends (twice at most).
     for _ in range(2):
