@@ -20,6 +20,10 @@ def _sets(parser: argparse.ArgumentParser, help: str) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="sets", help=help)
 
 
+def _logs(parser: argparse.ArgumentParser, help: str) -> None:
+    parser.add_argument("--logs", type=Path, default=None, metavar="DIR", help=help)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="microalign",
@@ -61,13 +65,7 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="print one JSON object (run_dir, status, outputs, steps, truth) and nothing else",
     )
-    r.add_argument(
-        "--logs",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="where run records go (default: $MICROALIGN_LOGS or ./logs)",
-    )
+    _logs(r, "where run records go (default: $MICROALIGN_LOGS or ./logs)")
     r.add_argument("--viewer", action="store_true", help="also stream to a live Rerun viewer it spawns")
     r.add_argument(
         "--connect",
@@ -132,18 +130,10 @@ def _parser() -> argparse.ArgumentParser:
         "--recipe", type=Path, default=None, help="with --reexecute: this recipe instead of the run's own"
     )
     _sets(rp, "with --reexecute: override a recipe field (repeatable)")
-    rp.add_argument(
-        "--logs", type=Path, default=None, metavar="DIR", help="with --reexecute: where the new run goes"
-    )
+    _logs(rp, "with --reexecute: where the new run goes")
     rp.add_argument("--json", action="store_true", help="with --reexecute: print the comparison as JSON")
     rs = sub.add_parser("runs", help="list the run records (newest first)")
-    rs.add_argument(
-        "--logs",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="where run records are (default: $MICROALIGN_LOGS or ./logs)",
-    )
+    _logs(rs, "where run records are (default: $MICROALIGN_LOGS or ./logs)")
     rs.add_argument(
         "--recipe", default=None, metavar="TEXT", help="only runs of recipes whose name contains TEXT"
     )
@@ -154,13 +144,7 @@ def _parser() -> argparse.ArgumentParser:
     rs.add_argument("--json", action="store_true", help="print a JSON list")
     sh = sub.add_parser("show", help="print one run's summary")
     sh.add_argument("run", help="a run folder, or a run id (or a prefix of one) under --logs")
-    sh.add_argument(
-        "--logs",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="where run records are (default: $MICROALIGN_LOGS or ./logs)",
-    )
+    _logs(sh, "where run records are (default: $MICROALIGN_LOGS or ./logs)")
     sh.add_argument("--json", action="store_true", help="print the summary as JSON")
     rpr = sub.add_parser(
         "repair",
@@ -203,13 +187,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     ct.add_argument("run", help="the run's folder, or its run id (or a prefix of one) under --logs")
     ct.add_argument("action", choices=("pause", "resume", "abort", "status"), help="what to do")
-    ct.add_argument(
-        "--logs",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="where run records are (default: $MICROALIGN_LOGS or ./logs)",
-    )
+    _logs(ct, "where run records are (default: $MICROALIGN_LOGS or ./logs)")
     ct.add_argument(
         "--wait",
         type=float,
