@@ -1,41 +1,64 @@
-# The two commands a newcomer runs: `make demo` and `make test`. Each creates .venv first.
-PYTHON ?= python3
-VENV   ?= .venv
-BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+# The two commands a newcomer runs: `make demo` and `make test`. Each brings .venv up to date
+# with uv.lock first (uv sync --locked), so every machine runs the same versions.
+PYTHON     ?= python3
+VENV       ?= .venv
+BIN        := $(VENV)/bin
+# uv itself, pinned, in a folder of its own (made with pip on first use); `make UV=uv` uses yours.
+UV_VERSION := 0.13.15
+UV         ?= .tools/bin/uv
+# Use the machine's Python (never download one) and keep the environment where the Makefile says.
+UV_ENV     := UV_PYTHON=$(PYTHON) UV_PYTHON_DOWNLOADS=never UV_PROJECT_ENVIRONMENT=$(VENV)
 
-.PHONY: demo test bench lint typecheck clean
+.PHONY: demo test test-latest check bench lint typecheck sync lock clean
 
-$(STAMP): pyproject.toml
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
-	touch $(STAMP)
+.tools/bin/uv:
+	$(PYTHON) -m venv .tools
+	.tools/bin/python -m pip install --quiet --disable-pip-version-check "uv==$(UV_VERSION)"
+
+# The locked environment: the project (editable) and its dev tools, exactly as uv.lock says.
+sync: $(UV)
+	$(UV_ENV) $(UV) sync --locked --extra dev --quiet
 
 # The whole closed-loop alignment on the simulated bench; prints each step and the result.
-demo: $(STAMP)
+demo: sync
 	$(BIN)/microalign run recipes/align_tube_to_hole.yaml --dry-run
 
-test: $(STAMP) typecheck
+test: sync
+	@$(MAKE) --no-print-directory check
+
+# Everything `make test` checks, against whatever $(VENV) holds.
+check: typecheck
 	$(BIN)/lint-imports
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 
-bench: $(STAMP)
+# The same checks in a fresh .venv-latest with the newest releases the bounds in pyproject.toml
+# allow, ignoring uv.lock: tells early that an upgrade breaks something, before the lock moves.
+test-latest: $(UV)
+	rm -rf .venv-latest
+	$(UV_ENV) $(UV) venv --quiet .venv-latest
+	VIRTUAL_ENV=.venv-latest $(UV_ENV) $(UV) pip install --quiet --upgrade -e '.[dev]'
+	@$(MAKE) --no-print-directory check VENV=.venv-latest
+
+# Move the lock to the newest releases the bounds allow (then run make test and commit uv.lock).
+lock: $(UV)
+	$(UV_ENV) $(UV) lock --upgrade
+
+bench: sync
 	$(BIN)/python benchmarks/run.py
 
 # mypy does not understand setuptools' package-dir mapping: give it a tree shaped like the
 # installed namespace package, made of symlinks.
-typecheck: $(STAMP)
+typecheck:
 	mkdir -p .typecheck/microalign
 	for d in engine plugins devices; do ln -sfn ../../$$d .typecheck/microalign/$$d; done
 	MYPYPATH=.typecheck $(BIN)/mypy --namespace-packages --explicit-package-bases \
 		-p microalign.engine -p microalign.plugins -p microalign.devices
 
-lint: $(STAMP)
+lint: sync
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/lint-imports
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis .import_linter_cache
+	rm -rf $(VENV) .venv-latest .tools .typecheck .pytest_cache .ruff_cache .hypothesis .import_linter_cache

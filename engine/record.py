@@ -64,6 +64,11 @@ def jsonable(value: Any) -> Any:
     return repr(value)
 
 
+def jsonable_object(value: Mapping[str, Any]) -> dict[str, Any]:
+    """:func:`jsonable` of a mapping, typed as the JSON object it is."""
+    return {str(k): jsonable(v) for k, v in value.items()}
+
+
 def _default(value: Any) -> Any:
     converted = jsonable(value)
     if converted is value or (isinstance(converted, str) and not isinstance(value, (str, Path))):

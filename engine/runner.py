@@ -31,7 +31,7 @@ from microalign.engine.errors import (
 from microalign.engine.located_errors import report_validation, validate_strict
 from microalign.engine.observe import Observers
 from microalign.engine.protocols import Camera
-from microalign.engine.record import RunRecord, jsonable, new_run_dir
+from microalign.engine.record import RunRecord, jsonable_object, new_run_dir
 from microalign.engine.resume import Resume
 from microalign.engine.run import RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
 from microalign.engine.run_devices import RunDevices
@@ -470,7 +470,7 @@ class Runner(RunDevices, RunPolicy):
             ]
         if truth_initial or truth_final:
             summary["truth"] = _merge_truth(truth_initial, truth_final)
-        summary = jsonable(summary)
+        summary = jsonable_object(summary)
         self.record.write_summary(summary)
         if started:
             self.obs.run_finished(self.info, summary)

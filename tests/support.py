@@ -42,6 +42,13 @@ def assert_verifies(env: dict[str, str], rrd: Path) -> None:
     assert "1 file verified without error." in out.stdout + out.stderr
 
 
+def uv_bin() -> str:
+    """The uv executable of the test environment (a dev dependency, so the tests need no other)."""
+    from uv import find_uv_bin
+
+    return find_uv_bin()
+
+
 def cli_env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(TESTS / "plugins"), env.get("PYTHONPATH", "")])

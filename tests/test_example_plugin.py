@@ -1,7 +1,7 @@
 """The example plugin (examples/microalign-example-plugin) as a user gets it, and the guide
 that quotes it.
 
-The package is installed by pip into a folder of its own (never into the project's
+The package is installed by uv's pip into a folder of its own (never into the project's
 environment, where every other test would see it); with that folder on PYTHONPATH the real
 ``microalign`` command finds it through its ``.dist-info`` entry point, autoload on. Every code
 snippet of docs/plugins.md must be the example's code, verbatim.
@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from support import ROOT
+from support import ROOT, uv_bin
 
 EXAMPLE = ROOT / "examples" / "microalign-example-plugin"
 GUIDE = ROOT / "docs" / "plugins.md"
@@ -27,20 +27,19 @@ BOX_PX = [1000, 150, 1140, 250]  # the recipe's box: a stretch of camera L's sil
 
 @pytest.fixture(scope="module")
 def example(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """``(copy, site)``: a copy of the example's folder and the folder pip installed it into.
-    pip builds in the source folder (``build/``, ``*.egg-info``): hence the copy. The build
-    runs in pip's isolated environment (the project's setuptools cannot build wheels alone)."""
+    """``(copy, site)``: a copy of the example's folder and the folder uv installed it into.
+    setuptools builds in the source folder (``build/``, ``*.egg-info``): hence the copy. The build
+    runs in an isolated environment (the project's setuptools cannot build wheels alone)."""
     base = tmp_path_factory.mktemp("example-plugin")
     copy, site = base / "src", base / "site"
     shutil.copytree(
         EXAMPLE, copy, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__", ".*_cache")
     )
     proc = subprocess.run(
-        [sys.executable, "-m", "pip", "install", "--no-deps", "--quiet", "--target", str(site), str(copy)],
+        [uv_bin(), "pip", "install", "--no-deps", "--quiet", "--target", str(site), str(copy)],
         capture_output=True,
         text=True,
         timeout=600,
-        env=dict(os.environ, PIP_DISABLE_PIP_VERSION_CHECK="1"),
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (site / "microalign_example" / "plugin.py").is_file()

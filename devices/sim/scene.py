@@ -79,9 +79,9 @@ class Optics:
         """``D/(D + z)``; 1 when orthographic."""
         return 1.0 if math.isinf(self.perspective_um) else self.perspective_um / (self.perspective_um + z_um)
 
-    def sigma_um(self, dz_um: NDArray[np.floating] | float, pix_var: float) -> NDArray[np.floating]:
+    def sigma_um(self, dz_um: NDArray[np.floating] | float, pix_var: float) -> NDArray[np.float64]:
         """Gaussian blur sigma (um) of a point ``dz_um`` from the focal plane."""
-        dz = np.asarray(dz_um)
+        dz = np.asarray(dz_um, dtype=np.float64)
         return np.sqrt(self.sigma0_um**2 + pix_var + (self.beta * dz) ** 2)
 
 

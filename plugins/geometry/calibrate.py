@@ -364,7 +364,7 @@ def solve_camera(
             )
         focus_note = f"; focus row |r_f| = {float(np.linalg.norm(rows[2])):.4f} (1 expected)"
     rot0, _ = nearest_rotation(np.column_stack([n0, o0, a0]))
-    state = _State(rot=rot0, k=k0, c=coef[3, :].copy())
+    state = _State(rot=rot0, k=k0, c=np.array(coef[3, :], dtype=np.float64))
 
     # 3. constrained Gauss-Newton, with the focus rows weighted by ratio = sigma_px / sigma_f
     obs = np.concatenate(obs_cols)
