@@ -21,7 +21,7 @@ sync: $(UV)
 
 # The whole closed-loop alignment on the simulated bench; prints each step and the result.
 demo: sync
-	$(BIN)/microalign run recipes/align_tube_to_hole.yaml --dry-run
+	$(BIN)/microalign run align_tube_to_hole --dry-run
 
 test: sync
 	@$(MAKE) --no-print-directory check

@@ -18,7 +18,7 @@ from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from microalign.engine import expr
+from microalign.engine import expr, shipped
 from microalign.engine.compiled import (
     Compiled,
     CompiledDevice,
@@ -573,7 +573,12 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
     c.check_templates(out_templates, scope, None)
     watch = c.watch(list(recipe.watch), recipe.devices)
     calibration = None
-    if recipe.calibration is not None:
+    if recipe.calibration is not None and shipped.is_name(recipe.calibration):
+        try:
+            calibration = shipped.shipped_calibration(recipe.calibration)
+        except shipped.NotShipped as exc:
+            c.err(("calibration",), str(exc))
+    elif recipe.calibration is not None:
         try:
             calibration = (recipe_dir / recipe.calibration).resolve()
             found = calibration.is_file()

@@ -24,6 +24,16 @@ def _logs(parser: argparse.ArgumentParser, help: str) -> None:
     parser.add_argument("--logs", type=Path, default=None, metavar="DIR", help=help)
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        ours = version("microalign")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        ours = "unknown (not installed)"
+    return f"microalign {ours} (Python {sys.version.split()[0]})"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="microalign",
@@ -37,16 +47,19 @@ def _parser() -> argparse.ArgumentParser:
         metavar="MODULE",
         help="load a plugin module by name (repeatable)",
     )
+    p.add_argument("-V", "--version", action="version", version=_version())
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     r = sub.add_parser("run", help="run a recipe", description="Run a recipe and record it.")
-    r.add_argument("recipe", type=Path, nargs="?", help="the recipe file (YAML)")
+    r.add_argument(
+        "recipe", type=Path, nargs="?", help="a recipe file (YAML), or the name of a shipped recipe"
+    )
     r.add_argument(
         "--resume",
-        type=Path,
         default=None,
-        metavar="RUN_DIR",
-        help="continue a failed, aborted or killed run from the step that did not finish, into its record",
+        metavar="RUN",
+        help="continue a failed, aborted or killed run from the step that did not finish, into its record "
+        "(its folder, or its run id or a prefix of one under --logs)",
     )
     r.add_argument(
         "--dry-run",
@@ -101,7 +114,7 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     v = sub.add_parser("validate", help="check recipes without opening any device")
-    v.add_argument("recipes", type=Path, nargs="+", help="recipe files")
+    v.add_argument("recipes", type=Path, nargs="+", help="recipe files, or names of shipped recipes")
     _sets(v, "check with these overrides applied")
     v.add_argument(
         "--deep",
@@ -116,8 +129,28 @@ def _parser() -> argparse.ArgumentParser:
 
     sub.add_parser("schema", help="print the JSON Schema of recipes (for editors)")
 
+    rc = sub.add_parser(
+        "recipes",
+        help="list the recipes shipped with microalign, show one, or copy one to start from",
+        description="The recipes and calibration files installed with microalign. `microalign run NAME` "
+        "runs a shipped recipe by name; a recipe's `calibration: NAME` names a shipped calibration.",
+    )
+    rc.add_argument(
+        "action",
+        nargs="?",
+        choices=("list", "show", "copy"),
+        default="list",
+        help="what to do (default list)",
+    )
+    rc.add_argument("name", nargs="?", help="show, copy: the recipe's name")
+    rc.add_argument("dir", nargs="?", type=Path, default=Path("."), help="copy: where to (default: here)")
+    rc.add_argument("--force", action="store_true", help="copy: overwrite a file of that name")
+    rc.add_argument("--json", action="store_true", help="list: print a JSON object")
+
     rp = sub.add_parser("replay", help="open a run's recording in the Rerun viewer")
-    rp.add_argument("run_dir", type=Path, help="a run folder (logs/...) or a .rrd file")
+    rp.add_argument(
+        "run_dir", type=Path, help="a run folder, a run id (or a prefix of one) under --logs, or a .rrd file"
+    )
     rp.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
     rp.add_argument("--web-port", type=int, default=None, help="web viewer port (default: a free one)")
     rp.add_argument("--data-port", type=int, default=None, help="port serving the .rrd (default: a free one)")
@@ -130,7 +163,7 @@ def _parser() -> argparse.ArgumentParser:
         "--recipe", type=Path, default=None, help="with --reexecute: this recipe instead of the run's own"
     )
     _sets(rp, "with --reexecute: override a recipe field (repeatable)")
-    _logs(rp, "with --reexecute: where the new run goes")
+    _logs(rp, "where run records are, to look the run id up in; with --reexecute also where the new run goes")
     rp.add_argument("--json", action="store_true", help="with --reexecute: print the comparison as JSON")
     rs = sub.add_parser("runs", help="list the run records (newest first)")
     _logs(rs, "where run records are (default: $MICROALIGN_LOGS or ./logs)")
@@ -142,6 +175,37 @@ def _parser() -> argparse.ArgumentParser:
     )
     rs.add_argument("-n", type=int, default=None, metavar="N", help="only the newest N")
     rs.add_argument("--json", action="store_true", help="print a JSON list")
+    rs.add_argument(
+        "--columns",
+        default=None,
+        metavar="A,B",
+        help="the output columns to show (default: the recipes' scalar outputs, at most 6)",
+    )
+    pr = sub.add_parser(
+        "prune",
+        help="delete old run records",
+        description="Delete old run records under --logs: with --keep N all but the newest N, with "
+        "--before DATE those started before DATE; given both, a record goes only if both hold (it is "
+        "not among the newest N and it started before DATE). --recipe and --status choose the "
+        "records first (--keep counts among those). A running or paused run (its control socket "
+        "answers) is never deleted, nor a symbolic link, nor anything that is not a run folder. No "
+        "confirmation is asked: --dry-run lists what would go.",
+    )
+    _logs(pr, "where run records are (default: $MICROALIGN_LOGS or ./logs)")
+    pr.add_argument("--keep", type=int, default=None, metavar="N", help="keep the newest N")
+    pr.add_argument(
+        "--before",
+        default=None,
+        metavar="DATE",
+        help="delete those started before DATE: an ISO date or date and time, e.g. 2026-12-01 or "
+        "2026-12-01T12:00 (local time)",
+    )
+    pr.add_argument(
+        "--recipe", default=None, metavar="TEXT", help="only runs of recipes whose name contains TEXT"
+    )
+    pr.add_argument("--status", default=None, help="only runs that ended so (succeeded, failed, ...)")
+    pr.add_argument("--dry-run", action="store_true", help="delete nothing: list what would go, with sizes")
+    pr.add_argument("--json", action="store_true", help="print what was chosen and done as JSON")
     sh = sub.add_parser("show", help="print one run's summary")
     sh.add_argument("run", help="a run folder, or a run id (or a prefix of one) under --logs")
     _logs(sh, "where run records are (default: $MICROALIGN_LOGS or ./logs)")
@@ -153,7 +217,10 @@ def _parser() -> argparse.ArgumentParser:
         "them, repair run.rrd (the original kept as run.rrd.killed), end frames.jsonl at its last whole "
         "line, and mark the run killed. Nothing is deleted.",
     )
-    rpr.add_argument("run_dir", type=Path, help="the killed run's folder")
+    rpr.add_argument(
+        "run_dir", help="the killed run's folder, or its run id (or a prefix of one) under --logs"
+    )
+    _logs(rpr, "where run records are (default: $MICROALIGN_LOGS or ./logs)")
     rpr.add_argument("--force", action="store_true", help="repair even a run whose summary.json exists")
     rpr.add_argument("--json", action="store_true", help="print what was found and done as JSON")
     em = sub.add_parser(
@@ -212,9 +279,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     an.add_argument(
         "--calibration",
-        type=Path,
-        default=Path("recipes/calibration/paper.yaml"),
-        help="calibration file (default: %(default)s, the paper's)",
+        default="paper",
+        metavar="NAME|FILE",
+        help="a shipped calibration by name, or a calibration file (default: %(default)s, the paper's)",
     )
     an.add_argument(
         "--vector",
@@ -249,8 +316,10 @@ COMMANDS = {
     "ctl": "microalign.engine.cli_run",
     "replay": "microalign.engine.cli_records",
     "runs": "microalign.engine.cli_records",
+    "prune": "microalign.engine.cli_records",
     "show": "microalign.engine.cli_records",
     "repair": "microalign.engine.cli_records",
+    "recipes": "microalign.engine.cli_recipes",
     "plugins": "microalign.engine.cli_tools",
     "schema": "microalign.engine.cli_tools",
     "emulate": "microalign.engine.cli_tools",

@@ -7,6 +7,7 @@ import json
 import signal
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from microalign.engine.cli_common import (
@@ -18,14 +19,26 @@ from microalign.engine.cli_common import (
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from microalign.engine.cli_common import UsageError
     from microalign.engine.errors import MicroalignError
+    from microalign.engine.runs import resolve_run
     from microalign.engine.viewer import open_viewer, serve_web
 
-    if args.reexecute:
-        return _reexecute(args)
-    rrd = args.run_dir / "run.rrd" if args.run_dir.is_dir() else args.run_dir
-    if not rrd.is_file():
-        raise MicroalignError(f"{args.run_dir}: no recording (run.rrd) found")
+    given: Path = args.run_dir
+    if given.is_file() and given.name not in ("summary.json", "events.jsonl") and not args.reexecute:
+        rrd = given  # a recording of its own (a .rrd file)
+    else:  # a run folder, or a run id (or the start of one) under --logs, found as `show` finds it
+        try:
+            run_dir = resolve_run(str(given), logs_dir(args))
+        except MicroalignError as exc:  # the argument names no run: a usage error
+            raise UsageError(str(exc)) from None
+        if args.reexecute:
+            return _reexecute(args, run_dir)
+        rrd = run_dir / "run.rrd"
+        if not rrd.is_file():
+            raise MicroalignError(
+                f"{run_dir}: no recording (run.rrd) in the run's folder (run with --no-rrd?)"
+            )
     if not args.web:
         return open_viewer(rrd)
 
@@ -45,21 +58,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _reexecute(args: argparse.Namespace) -> int:
+def _reexecute(args: argparse.Namespace, run_dir: Path) -> int:
     from microalign.engine.console import Console
-    from microalign.engine.errors import MicroalignError
     from microalign.engine.reexecute import reexecute
 
-    if not (args.run_dir / "summary.json").is_file() and not (args.run_dir / "events.jsonl").is_file():
-        raise MicroalignError(f"{args.run_dir}: not a run folder (no summary.json, no events.jsonl)")
     plugins = plugins_for(args.plugin)
     if not args.json:
         plugins.pm.register(Console(), name="microalign.console")
-    outcome = reexecute(args.run_dir, plugins, recipe=args.recipe, sets=args.sets, logs_dir=args.logs)
+    outcome = reexecute(run_dir, plugins, recipe=args.recipe, sets=args.sets, logs_dir=args.logs)
     if args.json:
         print(json.dumps(outcome.as_json(), default=str))
     else:
-        print(f"re-executed {args.run_dir} on its frames: {outcome.status}; new record: {outcome.run_dir}")
+        print(f"re-executed {run_dir} on its frames: {outcome.status}; new record: {outcome.run_dir}")
         print(
             f"  {outcome.frames} frames served; largest distance to a recorded state: "
             f"{outcome.max_distance:.6g} (um or deg)"
@@ -78,16 +88,68 @@ def _reexecute(args: argparse.Namespace) -> int:
 def cmd_runs(args: argparse.Namespace) -> int:
     import shutil
 
-    from microalign.engine.runs import find_runs, format_runs, runs_json, select_runs
+    from microalign.engine.runs import find_runs, format_runs, output_names, runs_json, select_runs
 
     logs = logs_dir(args)
     entries = select_runs(find_runs(logs), recipe=args.recipe, status=args.status, limit=args.n)
+    columns = (
+        _columns(args.columns, output_names(entries), bool(entries)) if args.columns is not None else None
+    )
     if args.json:
         print(json.dumps(runs_json(entries), indent=2))
     else:
         width = shutil.get_terminal_size().columns if sys.stdout.isatty() else None
-        print(format_runs(entries, width=width, logs_dir=logs, recipe=args.recipe, status=args.status))
+        print(
+            format_runs(
+                entries, width=width, logs_dir=logs, recipe=args.recipe, status=args.status, columns=columns
+            )
+        )
     return EXIT_OK
+
+
+def _columns(text: str, known: list[str], listed: bool) -> list[str]:
+    """The output names ``--columns a,b`` gives (``''``: none), each an output of a listed run
+    (if any run is ``listed``)."""
+    from microalign.engine.cli_common import UsageError
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in known] if listed else []
+    if unknown and known:
+        raise UsageError(
+            f"--columns {text!r}: no listed run has an output {', '.join(map(repr, unknown))}; "
+            f"their outputs are {', '.join(known)}"
+        )
+    if unknown:
+        raise UsageError(f"--columns {text!r}: the listed runs have no outputs")
+    return names
+
+
+def cmd_prune(args: argparse.Namespace) -> int:
+    from microalign.engine.cli_common import UsageError
+    from microalign.engine.errors import MicroalignError
+    from microalign.engine.prune import format_prune, parse_before, prune, prune_json
+    from microalign.engine.runs import check_status
+
+    if args.keep is None and args.before is None:
+        raise UsageError("prune: give --keep N, --before DATE or both (see microalign prune --help)")
+    if args.keep is not None and args.keep < 0:
+        raise UsageError(f"--keep {args.keep}: give a count of runs to keep, 0 or more")
+    try:
+        before = parse_before(args.before) if args.before is not None else None
+        if args.status is not None:
+            check_status(args.status)
+    except MicroalignError as exc:
+        raise UsageError(str(exc)) from None
+    report = prune(
+        logs_dir(args),
+        keep=args.keep,
+        before=before,
+        recipe=args.recipe,
+        status=args.status,
+        dry_run=args.dry_run,
+    )
+    print(json.dumps(prune_json(report), indent=2) if args.json else format_prune(report))
+    return EXIT_FAILED if report.failed else EXIT_OK
 
 
 def cmd_show(args: argparse.Namespace) -> int:
@@ -101,12 +163,14 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 def cmd_repair(args: argparse.Namespace) -> int:
     from microalign.engine.repair import repair_run
+    from microalign.engine.runs import resolve_run
 
-    report = repair_run(args.run_dir, force=args.force)
+    run_dir = resolve_run(args.run_dir, logs_dir(args))
+    report = repair_run(run_dir, force=args.force)
     if args.json:
         print(json.dumps(report.as_json()))
         return EXIT_OK
-    print(f"{args.run_dir}: marked killed")
+    print(f"{run_dir}: marked killed")
     running = f"; it was running step {report.running!r}" if report.running else ""
     print(f"  {report.events} events kept, {report.steps_finished} step executions finished{running}")
     print(f"  {report.frames} frames kept; recording: {report.recording}")

@@ -24,11 +24,14 @@ from microalign.engine.cli_common import (
 def cmd_validate(args: argparse.Namespace) -> int:
     from microalign.engine.diagnostics import RecipeError
     from microalign.engine.load import load_recipe
+    from microalign.engine.shipped import resolve_recipe
 
     plugins = plugins_for(args.plugin)
     bad = 0
-    for path in args.recipes:
+    for arg in args.recipes:
+        path = arg
         try:
+            path = resolve_recipe(arg)
             c = load_recipe(path, plugins.registry, args.sets)
             if c.calibration is not None:
                 plugins.pm.hook.microalign_check_calibration(path=c.calibration)
@@ -43,15 +46,15 @@ def cmd_validate(args: argparse.Namespace) -> int:
             if report.violation or report.problem:
                 bad += 1
                 what = "a move breaks a limit" if report.violation else "the dry run failed"
-                print(f"{path}: pre-flight: {what}: {report.violation or report.problem}", file=sys.stderr)
+                print(f"{arg}: pre-flight: {what}: {report.violation or report.problem}", file=sys.stderr)
                 continue
             for note in report.notes:
-                print(f"{path}: pre-flight: note: {note}", file=sys.stderr)
+                print(f"{arg}: pre-flight: note: {note}", file=sys.stderr)
             print(
-                f"{path}: ok ({len(c.ids)} steps, {len(c.recipe.devices)} devices; pre-flight: {len(report.plan)} moves within limits)"
+                f"{arg}: ok ({len(c.ids)} steps, {len(c.recipe.devices)} devices; pre-flight: {len(report.plan)} moves within limits)"
             )
             continue
-        print(f"{path}: ok ({len(c.ids)} steps, {len(c.recipe.devices)} devices)")
+        print(f"{arg}: ok ({len(c.ids)} steps, {len(c.recipe.devices)} devices)")
     return EXIT_USAGE if bad else EXIT_OK
 
 
@@ -63,6 +66,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from microalign.engine.run import RecordingOptions
     from microalign.engine.run_policy import refuse_unanswerable
     from microalign.engine.runner import Runner
+    from microalign.engine.shipped import resolve_recipe
 
     plugins = plugins_for(args.plugin)
     resume = None
@@ -75,6 +79,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     elif args.recipe is None:
         raise UsageError("run: give a recipe file, or --resume RUN_DIR")
     else:
+        args.recipe = resolve_recipe(args.recipe)
         compiled = load_recipe(args.recipe, plugins.registry, args.sets)
         recipe_dir = args.recipe.resolve().parent
     if compiled.calibration is not None:  # a broken file is refused before any device opens
@@ -170,13 +175,15 @@ def _resumed(args: argparse.Namespace, plugins: Any) -> tuple[Any, Any, Path]:
     from microalign.engine.errors import MicroalignError
     from microalign.engine.load import apply_override
     from microalign.engine.resume import plan_resume, resumable
+    from microalign.engine.runs import resolve_run
     from microalign.engine.source import load_file
 
-    run_dir: Path = args.resume
     if args.recipe is not None or args.dry_run or args.emulate:
         raise UsageError(
             "run --resume: the run's own recipe and mode are used; give no recipe, --dry-run or --emulate"
         )
+    run_dir = resolve_run(str(args.resume), logs_dir(args))
+    args.resume = run_dir
     resolved = run_dir / "recipe.resolved.yaml"
     if not resolved.is_file():
         raise MicroalignError(f"{run_dir}: not a run folder (no recipe.resolved.yaml)")

@@ -7,6 +7,7 @@ import json
 import signal
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from microalign.engine.cli_common import (
@@ -17,13 +18,20 @@ from microalign.engine.cli_common import (
 
 
 def cmd_plugins(args: argparse.Namespace) -> int:
+    import shutil
+
     from microalign.engine.reference import describe_plugins, format_plugins, markdown_reference
 
+    plugins = plugins_for(args.plugin)  # a disabled or hookless plugin has been warned of on stderr
     if args.markdown:
-        print(markdown_reference(plugins_for(args.plugin).registry), end="")
+        print(markdown_reference(plugins.registry), end="")
         return EXIT_OK
-    info = describe_plugins(plugins_for(args.plugin).registry)
-    print(json.dumps(info, indent=2) if args.json else format_plugins(info))
+    info = describe_plugins(plugins.registry, plugins.disabled, plugins.hookless)
+    if args.json:
+        print(json.dumps(info, indent=2))
+    else:  # wrapped to a terminal's width; piped, each description whole on its line
+        width = shutil.get_terminal_size().columns - 1 if sys.stdout.isatty() else None
+        print(format_plugins(info, width=width))
     return EXIT_OK
 
 
@@ -141,9 +149,16 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         params["axis_sigma_deg"] = args.axis_sigma_deg
     if args.scale_sigma_pct is not None:
         params["scale_sigma_pct"] = args.scale_sigma_pct
-    calibration = args.calibration.resolve()
-    if not calibration.is_file():
-        raise MicroalignError(f"calibration file {args.calibration} not found (give --calibration FILE)")
+    from microalign.engine.shipped import NotShipped, is_name, shipped_calibration
+
+    try:
+        calibration = shipped_calibration(args.calibration) if is_name(args.calibration) else None
+    except NotShipped as exc:
+        raise MicroalignError(f"--calibration: {exc}") from None
+    if calibration is None:
+        calibration = Path(args.calibration).resolve()
+        if not calibration.is_file():
+            raise MicroalignError(f"--calibration: calibration file {args.calibration} not found")
     outputs, log = run_alone(plugins_for(args.plugin).registry, ANALYZE_STEP, params, calibration)
     if args.json:
         print(json.dumps(outputs))

@@ -195,7 +195,11 @@ class Recipe(_Strict):
         default_factory=dict, description="Values a user can override with --set vars.NAME=VALUE."
     )
     devices: dict[Identifier, DeviceSpec] = Field(default_factory=dict, description="The devices, by name.")
-    calibration: str | None = Field(None, description="Calibration file, relative to the recipe's folder.")
+    calibration: str | None = Field(
+        None,
+        description="A shipped calibration by name (e.g. paper), or a calibration file's path "
+        "relative to the recipe's folder (e.g. ./bench.yaml).",
+    )
     steps: list[StepItem] = Field(min_length=1, description="The steps, run in order.")
     outputs: dict[Identifier, Any] = Field(
         default_factory=dict, description="What the recipe reports: name -> ${...} reference."

@@ -3,18 +3,59 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+import inspect
+import textwrap
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args, get_origin
 
 from pydantic import BaseModel
 from pydantic.json_schema import models_json_schema
 
 from microalign.engine.recipe import Recipe
-from microalign.engine.registry import Registry, device_refs
+from microalign.engine.registry import DeviceType, Registry, StepType, device_refs
+
+if TYPE_CHECKING:
+    from microalign.engine.plugins import DisabledPlugin, HooklessPlugin
 
 __all__ = ["describe_plugins", "format_plugins", "markdown_reference", "recipe_schema"]
 
 
-def _fields(model: type[BaseModel]) -> list[dict[str, Any]]:
+def _paragraph(doc: str | None) -> str:
+    """The first paragraph of a docstring, on one line."""
+    return " ".join((doc or "").strip().split("\n\n")[0].split())
+
+
+def _description(kind: StepType | DeviceType) -> str:
+    """A type's whole description. The registry keeps the first line of the docstring, which
+    may stop mid-sentence; this is the first paragraph of that docstring, which ends where its
+    author ended it (a description given otherwise is kept as it is)."""
+    source = kind.run if isinstance(kind, StepType) else kind.cls
+    whole = _paragraph(inspect.getdoc(source))
+    first = " ".join(kind.description.split())
+    return whole if first and whole.startswith(first) else kind.description
+
+
+def _models_in(tp: Any, at: str = "") -> list[tuple[type[BaseModel], str]]:
+    """The models a parameter's type holds, each with where its fields go below the parameter:
+    ``""`` (the value itself), ``".<name>"`` (each value of a map), ``"[]"`` (each item)."""
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return [(tp, at)]
+    origin, args = get_origin(tp), get_args(tp)
+    if origin is Annotated:
+        return _models_in(args[0], at)
+    if isinstance(origin, type) and issubclass(origin, Mapping) and len(args) == 2:
+        return _models_in(args[1], at + ".<name>")
+    if isinstance(origin, type) and issubclass(origin, Sequence | set | frozenset):
+        return [m for a in args if a is not Ellipsis for m in _models_in(a, at + "[]")]
+    return [m for a in args for m in _models_in(a, at)]
+
+
+def _fields(
+    model: type[BaseModel], path: str = "", within: tuple[type[BaseModel], ...] = ()
+) -> list[dict[str, Any]]:
+    """A model's fields: name, type, whether required, default, description, the device kind a
+    device name must provide, and the fields of a model used as the type (``fields``, with
+    ``fields_path``: where they are written, from the top of ``with:``)."""
     schema = model.model_json_schema()
     props = schema.get("properties", {})
     required = set(schema.get("required", []))
@@ -38,6 +79,11 @@ def _fields(model: type[BaseModel]) -> list[dict[str, Any]]:
                 )
         if name in refs:
             entry["device"] = refs[name].kind.__name__
+        nested = {m: at for m, at in _models_in(info.annotation) if m not in within and m is not model}
+        if len(nested) == 1:  # a union of several models is named by its type (and in the Markdown)
+            ((sub, at),) = nested.items()
+            entry["fields_path"] = f"{path}{key}{at}"
+            entry["fields"] = _fields(sub, entry["fields_path"] + ".", (*within, model))
         out.append(entry)
     return out
 
@@ -61,14 +107,19 @@ def _type_text(prop: dict[str, Any], defs: dict[str, Any]) -> str:
     return str(t)
 
 
-def describe_plugins(registry: Registry) -> dict[str, Any]:
-    """Every step and device type with its parameters (and a step's outputs)."""
+def describe_plugins(
+    registry: Registry,
+    disabled: Sequence[DisabledPlugin] = (),
+    hookless: Sequence[HooklessPlugin] = (),
+) -> dict[str, Any]:
+    """Every step and device type with its parameters (and a step's outputs); the installed
+    plugins left out because they failed, and the plugins that register no hooks."""
     return {
         "steps": [
             {
                 "name": s.name,
                 "plugin": s.plugin,
-                "description": s.description,
+                "description": _description(s),
                 "params": _fields(s.params),
                 "outputs": _fields(s.outputs),
             }
@@ -78,16 +129,46 @@ def describe_plugins(registry: Registry) -> dict[str, Any]:
             {
                 "name": d.name,
                 "plugin": d.plugin,
-                "description": d.description,
+                "description": _description(d),
                 "simulated": d.simulated,
                 "params": _fields(d.params),
             }
             for d in sorted(registry.devices.values(), key=lambda d: d.name)
         ],
+        "disabled": [d.as_json() for d in disabled],
+        "no_hooks": [h.as_json() for h in hookless],
     }
 
 
-def format_plugins(info: dict[str, Any]) -> str:
+def _wrapped(text: str, indent: int, width: int | None, hang: int = 4) -> list[str]:
+    """``text`` indented; with a width, wrapped at spaces onto continuation lines ``hang``
+    further in (never cut); without one (not a terminal), on one line."""
+    if width is None:
+        return [" " * indent + text]
+    return textwrap.wrap(
+        text,
+        width=max(width, indent + 40),
+        initial_indent=" " * indent,
+        subsequent_indent=" " * (indent + hang),
+        break_long_words=False,
+        break_on_hyphens=False,
+    ) or [""]
+
+
+def _field_lines(fields: list[dict[str, Any]], indent: int, width: int | None) -> list[str]:
+    lines: list[str] = []
+    for f in fields:
+        default = "" if f["required"] else f" = {f.get('default')!r}"
+        dev = f" (device: {f['device']})" if "device" in f else ""
+        about = f"  {f['description']}" if f["description"] else ""
+        lines += _wrapped(f"{f['name']}: {f['type']}{default}{dev}{about}", indent, width)
+        if f.get("fields"):  # a model as the type: its fields, under it
+            lines += _field_lines(f["fields"], indent + 2, width)
+    return lines
+
+
+def format_plugins(info: dict[str, Any], width: int | None = None) -> str:
+    """The ``microalign plugins`` listing; ``width`` (a terminal's) wraps long lines."""
     lines: list[str] = []
     for section, title in (("steps", "Step types"), ("devices", "Device types")):
         lines.append(f"{title}:")
@@ -95,16 +176,23 @@ def format_plugins(info: dict[str, Any]) -> str:
             sim = " (simulated)" if entry.get("simulated") else ""
             lines.append(f"\n  {entry['name']}{sim}  [{entry['plugin']}]")
             if entry["description"]:
-                lines.append(f"    {entry['description']}")
+                lines += _wrapped(entry["description"], 4, width, hang=0)
             for group in ("params", "outputs"):
                 fields = entry.get(group)
                 if not fields:
                     continue
                 lines.append(f"    {group}:")
-                for f in fields:
-                    default = "" if f["required"] else f" = {f.get('default')!r}"
-                    dev = f" (device: {f['device']})" if "device" in f else ""
-                    lines.append(f"      {f['name']}: {f['type']}{default}{dev}  {f['description']}")
+                lines += _field_lines(fields, 6, width)
+        lines.append("")
+    if info.get("disabled"):
+        lines.append("Disabled plugins (they failed to load; their types are missing above):")
+        for d in info["disabled"]:
+            lines += _wrapped(d["message"], 2, width)
+        lines.append("")
+    if info.get("no_hooks"):
+        lines.append("Plugins that register nothing:")
+        for h in info["no_hooks"]:
+            lines += _wrapped(h["message"], 2, width)
         lines.append("")
     return "\n".join(lines)
 
@@ -128,14 +216,20 @@ def _table(fields: list[dict[str, Any]], with_default: bool) -> list[str]:
     head = "| name | type | default | description |" if with_default else "| name | type | description |"
     rule = "|---|---|---|---|" if with_default else "|---|---|---|"
     rows = [head, rule]
-    for f in fields:
-        kind = _cell(f["type"]) + (f" (device: {f['device']})" if "device" in f else "")
-        cells = (
-            [f"`{f['name']}`", kind]
-            + ([_default_text(f)] if with_default else [])
-            + [_cell(f["description"])]
-        )
-        rows.append("| " + " | ".join(cells) + " |")
+
+    def add(fields: list[dict[str, Any]], path: str) -> None:
+        for f in fields:
+            kind = _cell(f["type"]) + (f" (device: {f['device']})" if "device" in f else "")
+            cells = (
+                [f"`{path}{f['name']}`", kind]
+                + ([_default_text(f)] if with_default else [])
+                + [_cell(f["description"])]
+            )
+            rows.append("| " + " | ".join(cells) + " |")
+            if f.get("fields"):  # a model as the type: its fields, by their path below this one
+                add(f["fields"], f["fields_path"] + ".")
+
+    add(fields, "")
     return [*rows, ""]
 
 
@@ -177,7 +271,7 @@ def markdown_reference(registry: Registry) -> str:
         lines += [
             f"### `{s.name}`",
             "",
-            s.description or "(no description)",
+            _description(s) or "(no description)",
             "",
             f"Plugin: `{s.plugin}`.",
             "",
@@ -197,7 +291,7 @@ def markdown_reference(registry: Registry) -> str:
         lines += [
             f"### `{d.name}`",
             "",
-            d.description or "(no description)",
+            _description(d) or "(no description)",
             "",
             f"Plugin: `{d.plugin}`.{sim}",
             "",
@@ -207,7 +301,7 @@ def markdown_reference(registry: Registry) -> str:
     if nested:
         lines += ["## Parameter types", "", "Models used inside the parameters above.", ""]
         for m in nested:
-            doc = (m.__doc__ or "").strip().split("\n")[0]
+            doc = _paragraph(m.__doc__)
             lines += [f"### `{m.__name__}`", "", *([doc, ""] if doc else []), *_table(_fields(m), True)]
     return "\n".join(lines).rstrip() + "\n"
 

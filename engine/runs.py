@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -20,15 +21,21 @@ from typing import Any
 from microalign.engine.errors import MicroalignError
 
 __all__ = [
+    "MAX_COLUMNS",
     "STATUSES",
     "RunEntry",
+    "RunsTable",
+    "check_status",
     "find_runs",
+    "format_output",
     "format_runs",
+    "output_names",
     "read_entry",
     "read_events",
     "resolve_run",
     "run_folder",
     "runs_json",
+    "runs_table",
     "select_runs",
 ]
 
@@ -43,6 +50,8 @@ _TAIL_BYTES = 1 << 16
 _TIME = "%Y-%m-%d %H:%M:%S"
 _LOGS_HINT = "point at another with --logs DIR or $MICROALIGN_LOGS"
 _FAILED = ("failed", "timeout", "aborted")
+_NON_FINITE = ("nan", "inf", "-inf")
+"""How summary.json spells the non-finite floats."""
 
 
 @dataclass(frozen=True)
@@ -60,12 +69,13 @@ class RunEntry:
     emulated: bool
     duration_s: float | None
     """For an ``incomplete`` run: the time up to its last recorded event."""
-    final_angle_deg: float | None
-    """``outputs.final_angle_deg`` when the recipe has that output and it has a value."""
     error: str | None
     """The first line of the run's error message."""
     problem: str | None = None
     """Why the folder could not be read cleanly."""
+    outputs: Mapping[str, Any] = field(default_factory=dict)
+    """The recipe's outputs as ``summary.json`` holds them, in the recipe's declared order (a name
+    whose reference had no value holds None); empty for a run without a summary."""
 
 
 # ------------------------------------------------------------------ reading one folder
@@ -166,7 +176,7 @@ def _num(value: Any) -> float | None:
         return None
     if isinstance(value, (int, float)):
         return float(value)
-    if isinstance(value, str) and value in ("nan", "inf", "-inf"):
+    if isinstance(value, str) and value in _NON_FINITE:
         return float(value)
     return None
 
@@ -203,18 +213,20 @@ def read_entry(run_dir: Path) -> RunEntry:
         if wall is not None and math.isfinite(wall):
             started = datetime.fromtimestamp(wall).astimezone()
         outputs = summary.get("outputs")
-        angle = outputs.get("final_angle_deg") if isinstance(outputs, dict) else None
+        status = summary["status"]
+        if (live := _live(run_dir)) != "incomplete":
+            status = live  # a resumed run: its old summary stays until it ends
         return RunEntry(
             run_dir,
             str(summary.get("run_id") or run_id),
             started,
             str(summary.get("recipe") or recipe),
-            summary["status"],
+            status,
             summary.get("dry_run") is True,
             summary.get("emulated") is True,
             _num(summary.get("duration_s")),
-            _num(angle),
             _error_message(summary.get("error")),
+            outputs={str(k): v for k, v in outputs.items()} if isinstance(outputs, dict) else {},
         )
     first, last, events_problem = _glance_events(run_dir)
     created = first if first is not None and first.get("event") == "run_created" else {}
@@ -229,7 +241,6 @@ def read_entry(run_dir: Path) -> RunEntry:
         created.get("dry_run") is True,
         created.get("emulated") is True,
         duration,
-        None,
         error,
         "; ".join(p for p in (problem, events_problem) if p) or None,
     )
@@ -240,7 +251,7 @@ def _live(run_dir: Path) -> str:
     ``incomplete``."""
     from microalign.engine.ctl import SOCKET_NAME, request
 
-    if not (run_dir / SOCKET_NAME).exists():
+    if not os.path.lexists(run_dir / SOCKET_NAME):
         return "incomplete"
     try:
         reply = request(run_dir, "status", timeout_s=1.0)
@@ -301,6 +312,11 @@ def select_runs(
     return chosen
 
 
+def check_status(text: str) -> str:
+    """The status ``--status TEXT`` names (a status or the start of one); MicroalignError if none."""
+    return _status(text)
+
+
 def _status(text: str) -> str:
     key = text.strip().lower()
     matches = [s for s in STATUSES if s.startswith(key)] if key else []
@@ -326,12 +342,129 @@ def _duration(seconds: float | None) -> str:
     return f"{minutes // 60} h {minutes % 60:02d} min"
 
 
-def _angle(value: float | None) -> str:
-    return "-" if value is None else f"{value:.4f} deg"
-
-
 def _when(started: datetime | None) -> str:
     return started.strftime(_TIME) if started else "-"
+
+
+MAX_COLUMNS = 6
+"""At most this many output columns in a table, unless they are named (``--columns``)."""
+_SHORT = 32
+"""A string output longer than this makes no column (a path, a message)."""
+
+
+def _scalar(value: Any) -> bool:
+    """Whether an output value makes a column: a number, a boolean or a short one-line string."""
+    if isinstance(value, (bool, int, float)):
+        return True
+    return isinstance(value, str) and len(value) <= _SHORT and "\n" not in value
+
+
+def _numeric(value: Any) -> bool:
+    if isinstance(value, str):
+        return value in _NON_FINITE
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def format_output(value: Any) -> str:
+    """An output value in a table cell: numbers to 4 significant digits (whole numbers under a
+    million as they are), booleans as YAML writes them, no value as ``-``, strings cut short, a
+    list or a table by its size."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int) and abs(value) < 1_000_000:
+        return str(value)
+    if isinstance(value, (int, float)):
+        return f"{value:.4g}"
+    if isinstance(value, list):
+        return f"({len(value)} values)"
+    if isinstance(value, dict):
+        return "(table)"
+    return _cut(" ".join(str(value).split()), _SHORT)
+
+
+def output_names(entries: Iterable[RunEntry]) -> list[str]:
+    """Every output name of the entries, whatever its value: newest run first, each run's in its
+    recipe's declared order."""
+    return list(dict.fromkeys(name for e in entries for name in e.outputs))
+
+
+@dataclass(frozen=True)
+class RunsTable:
+    """The cells of ``microalign runs``' table (:func:`runs_table`)."""
+
+    header: tuple[str, ...]
+    rows: list[tuple[str, ...]]
+    """One per entry. An output cell is blank for a run without that output, ``-`` for a run whose
+    output has no value."""
+    right: frozenset[int]
+    """The columns aligned right: duration and the numeric outputs."""
+    left_out: list[str]
+    """The scalar outputs that got no column: beyond :data:`MAX_COLUMNS`, or too wide for ``width``."""
+
+
+def _output_cell(entry: RunEntry, name: str) -> str:
+    return format_output(entry.outputs[name]) if name in entry.outputs else ""
+
+
+def runs_table(
+    entries: Sequence[RunEntry],
+    *,
+    columns: Sequence[str] | None = None,
+    width: int | None = None,
+    most: int = MAX_COLUMNS,
+) -> RunsTable:
+    """The table of ``entries``: started, recipe, status, duration, then their outputs, then the
+    run folder.
+
+    The output columns are ``columns`` if given; else every output that is a scalar (a number, a
+    boolean, a short string) in at least one entry, in the order of :func:`output_names`, and of
+    more than ``most`` the ``most`` present in the most entries. ``width`` (the terminal's)
+    shortens lines: the run id instead of the folder name, then the recipe cut, then (unless
+    ``columns`` is given) the outputs present in the fewest entries left out.
+    """
+    scalar = [n for n in output_names(entries) if any(_scalar(e.outputs.get(n)) for e in entries)]
+    present = {n: sum(n in e.outputs for e in entries) for n in scalar}
+    ranked = sorted(scalar, key=lambda n: -present[n])  # stable: ties keep their order
+    names = list(columns) if columns is not None else [n for n in scalar if n in ranked[:most]]
+
+    def build(names: Sequence[str], short: bool, recipe_w: int | None) -> list[tuple[str, ...]]:
+        header = ("started", "recipe", "status", "duration", *names, "run")
+        rows = [
+            (
+                _when(e.started),
+                e.recipe if recipe_w is None else _cut(e.recipe, recipe_w),
+                e.status + (f" ({m})" if (m := _mode(e.dry_run, e.emulated)) else ""),
+                _duration(e.duration_s),
+                *(_output_cell(e, n) for n in names),
+                e.run_id if short else e.run_dir.name,
+            )
+            for e in entries
+        ]
+        return [header, *rows]
+
+    def fit(names: Sequence[str]) -> list[tuple[str, ...]]:
+        table = build(names, True, None)
+        over = _line_width(table) - (width or 0)
+        recipe_w = max(len(r[1]) for r in table)
+        if over > 0 and recipe_w > 8:
+            table = build(names, True, max(8, recipe_w - over))
+        return table
+
+    table = build(names, False, None)
+    if width is not None and _line_width(table) > width:
+        table = fit(names)
+        while columns is None and names and _line_width(table) > width:
+            names.remove(next(n for n in reversed(ranked) if n in names))
+            table = fit(names)
+    right = {3} | {
+        4 + i
+        for i, n in enumerate(names)
+        if all(_numeric(e.outputs[n]) for e in entries if e.outputs.get(n) is not None)
+    }
+    left_out = [n for n in scalar if n not in names] if columns is None else []
+    return RunsTable(table[0], table[1:], frozenset(right), left_out)
 
 
 def format_runs(
@@ -341,45 +474,35 @@ def format_runs(
     logs_dir: Path | None = None,
     recipe: str | None = None,
     status: str | None = None,
+    columns: Sequence[str] | None = None,
 ) -> str:
-    """A table, one line per run, then the problems of folders that could not be read cleanly.
+    """A table, one line per run (see :func:`runs_table`), a line on the output columns left out,
+    then the problems of folders that could not be read cleanly.
 
-    ``width`` (the terminal's) shortens lines: the run id instead of the folder name, then the
-    recipe cut. ``logs_dir``, ``recipe`` and ``status`` only word the message for no runs.
+    ``logs_dir``, ``recipe`` and ``status`` only word the message for no runs.
     """
     if not entries:
         where = f" under {logs_dir}" if logs_dir is not None else ""
         which = [f"recipe matching {recipe!r}"] if recipe else []
         which += [f"status {_status(status)}"] if status else []
         return f"no runs{where}" + (" with " + " and ".join(which) if which else "")
-    header = ("started", "recipe", "status", "duration", "final angle", "run")
-    rows = [
-        (
-            _when(e.started),
-            e.recipe,
-            e.status + (f" ({m})" if (m := _mode(e.dry_run, e.emulated)) else ""),
-            _duration(e.duration_s),
-            _angle(e.final_angle_deg),
-            e.run_dir.name,
-        )
-        for e in entries
-    ]
-    table = [header, *rows]
-    if width is not None and _line_width(table) > width:
-        table = [header] + [(*r[:5], e.run_id) for r, e in zip(rows, entries, strict=True)]
-        over = _line_width(table) - width
-        recipe_w = max(len(r[1]) for r in table)
-        if over > 0 and recipe_w > 8:
-            cut = max(8, recipe_w - over)
-            table = [(r[0], _cut(r[1], cut), *r[2:]) for r in table]
-    widths = [max(len(r[i]) for r in table) for i in range(len(header))]
-    right = {3, 4}  # numbers line up on their units
+    t = runs_table(entries, columns=columns, width=width)
+    table = [t.header, *t.rows]
+    widths = [max(len(r[i]) for r in table) for i in range(len(t.header))]
     lines = [
         "  ".join(
-            c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))
+            c.rjust(w) if i in t.right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))
         ).rstrip()
         for r in table
     ]
+    if t.left_out:
+        n = len(t.left_out)
+        names = ", ".join(t.left_out[:6]) + (f" and {n - 6} more" if n > 6 else "")
+        lines += [
+            "",
+            f"{n} more output column{'s' * (n != 1)} left out ({names}): "
+            "`--recipe NAME` narrows the list, `--columns a,b` picks the columns",
+        ]
     problems = [f"  {e.run_dir.name}: {e.problem}" for e in entries if e.problem]
     return "\n".join(lines + (["", "problems:", *problems] if problems else []))
 
@@ -397,7 +520,8 @@ def _json_float(value: float | None) -> float | str | None:
 
 
 def runs_json(entries: Sequence[RunEntry]) -> list[dict[str, Any]]:
-    """The entries as plain JSON data (``--json``); times in ISO 8601 with the UTC offset."""
+    """The entries as plain JSON data (``--json``), with every output; times in ISO 8601 with the
+    UTC offset."""
     return [
         {
             "run_dir": str(e.run_dir),
@@ -408,7 +532,7 @@ def runs_json(entries: Sequence[RunEntry]) -> list[dict[str, Any]]:
             "dry_run": e.dry_run,
             "emulated": e.emulated,
             "duration_s": _json_float(e.duration_s),
-            "final_angle_deg": _json_float(e.final_angle_deg),
+            "outputs": dict(e.outputs),
             "error": e.error,
             "problem": e.problem,
         }

@@ -20,7 +20,7 @@ The format (``microalign.calibration/1``), a YAML file::
           scale_sigma_pct: [0.01, 0.01]           # of k_x, k_y, percent
       R: {...}
 
-Conventions are METHOD.md's: frame M (x, y horizontal, z up); for camera c the columns of
+Conventions are those of docs/method.md: frame M (x, y horizontal, z up); for camera c the columns of
 ``^M R_c`` are the image's u axis ``n`` (to the right), its v axis ``o`` (downward) and the
 optical axis ``a = n x o``, each a unit vector in M; a displacement ``(du, dv)`` px is the M
 vector ``k_x du n + k_y dv o`` um (Eq. 1).
@@ -74,7 +74,7 @@ __all__ = [
 
 FORMAT = "microalign.calibration/1"
 ORTHONORMAL_TOLERANCE = 0.02
-"""Largest entry of ``|R^T R - I|`` a calibration file's rotation may have (METHOD.md)."""
+"""Largest entry of ``|R^T R - I|`` a calibration file's rotation may have (docs/method.md)."""
 EXACT_TOLERANCE = 1e-9
 """Up to this ``|R^T R - I|`` a rotation counts as orthonormal to the digits written: it is
 kept as written, without a warning."""
@@ -289,8 +289,8 @@ def load_calibration(path: str | Path, *, as_written: bool = False) -> Calibrati
     """Load and check a calibration file (format in the module docstring).
 
     ``as_written`` keeps accepted rotations exactly as written instead of replacing them by
-    their nearest rotation: only to reproduce figures computed with such matrices (METHOD.md's
-    error examples use the paper's matrices as printed).
+    their nearest rotation: only to reproduce figures computed with such matrices (the paper's
+    error examples in docs/method.md use its matrices as printed).
 
     Raises :class:`~microalign.engine.diagnostics.RecipeError` with every problem found, each
     as ``FILE:LINE:COL: message``."""

@@ -17,7 +17,7 @@
 # alignment only reads it back (it is stopped with everything else if the run fails).
 name: align_tube_to_hole_hardware
 description: The closed-loop alignment on the MP-285, Zaber and OpenCV camera drivers.
-calibration: calibration/paper.yaml
+calibration: paper     # the shipped calibration by name (the paper's); a file: ./bench.yaml
 
 vars:
   manipulator_port: /dev/ttyUSB0

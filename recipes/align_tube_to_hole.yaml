@@ -13,7 +13,7 @@
 # rotation exactly (the paper's small-angle rule is reported beside it); `rotate` moves.
 name: align_tube_to_hole
 description: Measure hole and tube, rotate the sphere until the hole points along the tube.
-calibration: calibration/paper.yaml
+calibration: paper     # the shipped calibration by name (the paper's); a file: ./bench.yaml
 
 vars:
   seed: 1                                      # the bench's noise seed

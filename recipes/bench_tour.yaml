@@ -1,7 +1,12 @@
-# A dry run on the simulated two-microscope bench (`make demo`).
+# A short tour of the simulated two-microscope bench: one frame from each camera, no alignment.
+# Run it with `microalign run recipes/bench_tour.yaml` (every device is simulated: no hardware
+# moves, with or without --dry-run). It is not `make demo`, which dry-runs the whole closed-loop
+# alignment, recipes/align_tube_to_hole.yaml.
 #
 # The bench renders what cameras L and R see of the 500 um sphere, its 20 um hole and the
-# 17 um tube; this recipe grabs a frame from each and reports. Replay it with `microalign replay logs/<run>` (or `--web`).
+# 17 um tube; this recipe grabs a frame from each and reports. Replay it with
+# `microalign replay RUN` (RUN: its folder logs/<run>, or its run id or the start of one), or
+# add `--web` to get the web viewer's URL.
 name: bench_tour
 description: Grab both simulated cameras and report what they saw.
 

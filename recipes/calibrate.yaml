@@ -1,4 +1,4 @@
-# The cameras calibrate themselves (METHOD.md, "Frames and calibration"): the manipulator moves
+# The cameras calibrate themselves (docs/method.md, "Calibration"): the manipulator moves
 # the tube tip through nine known positions (the centre and corners of a box of +-30 um, 60 um
 # above where the tip starts),
 # each camera locates the tip sub-pixel in a frame focused on it, and least squares with
@@ -12,7 +12,7 @@
 # in focus after each move.
 name: calibrate
 description: Calibrate both cameras from known moves of the tube tip.
-calibration: calibration/paper.yaml
+calibration: paper     # the shipped calibration by name (the paper's); a file: ./bench.yaml
 
 vars:
   seed: 1

@@ -1,4 +1,4 @@
-# Measure the hole's pose on the simulated bench (METHOD.md, Eqs. 1-3), fully automatically.
+# Measure the hole's pose on the simulated bench (docs/method.md, Eqs. 1-3), fully automatically.
 #
 # Per camera: focus on the sphere's equator and fit a circle to its silhouette (the sphere
 # centre O1's image); focus on the hole inside the sphere's disc, take a focus stack around it,
@@ -9,7 +9,7 @@
 #   microalign run recipes/measure_hole.yaml --dry-run --set vars.hole_direction=[0.1,0.2,1]
 name: measure_hole
 description: Measure the hole vector with two cameras (sphere centre to hole centre).
-calibration: calibration/paper.yaml
+calibration: paper     # the shipped calibration by name (the paper's); a file: ./bench.yaml
 
 vars:
   seed: 1                                        # the bench's noise seed

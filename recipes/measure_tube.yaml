@@ -1,4 +1,4 @@
-# Measure the tube's pose on the simulated bench (METHOD.md, Eqs. 4-5), fully automatically.
+# Measure the tube's pose on the simulated bench (docs/method.md, Eqs. 4-5), fully automatically.
 #
 # The tube is sharp over only ~7 um of its length at any focus position. The paper focused on
 # a lower part (A1) and on another part (B) and took the centre of each sharp stretch on the
@@ -9,7 +9,7 @@
 #   microalign run recipes/measure_tube.yaml --dry-run
 name: measure_tube
 description: Measure the tube vector with two cameras (tip-side point to body-side point).
-calibration: calibration/paper.yaml
+calibration: paper     # the shipped calibration by name (the paper's); a file: ./bench.yaml
 
 vars:
   seed: 1

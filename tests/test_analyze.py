@@ -12,7 +12,7 @@ PAPER = ROOT / "recipes" / "calibration" / "paper.yaml"
 
 
 def test_analyze_reproduces_the_papers_tube_example() -> None:
-    """METHOD.md: +4 px on all four components of (16, -623) L and (-12, -660) R gives 0.435 deg
+    """docs/method.md: +4 px on all four components of (16, -623) L and (-12, -660) R gives 0.435 deg
     with the paper's matrices as printed (R_R corrected), 0.462 deg in the worst case of +-4 px."""
     res = run_cli("analyze", "--as-written", "--json", "--calibration", str(PAPER))
     assert res.returncode == 0, res.stderr
@@ -27,7 +27,7 @@ def test_analyze_with_the_nearest_rotations_and_a_calibration_uncertainty() -> N
     res = run_cli("analyze", "--json", "--calibration", str(PAPER), "--axis-sigma-deg", "0.1")
     out = res.json()
     assert out["shifted_deg"] == pytest.approx(0.4335, abs=0.0005)
-    # METHOD.md: a 0.1 deg error in a camera's rotation costs up to 0.1 deg, in both 0.14
+    # docs/method.md: a 0.1 deg error in a camera's rotation costs up to 0.1 deg, in both 0.14
     assert 0.05 < out["calibration_only_mean_deg"] < 0.15
     assert out["monte_carlo_mean_deg"] > out["points_only_mean_deg"]
 
@@ -47,8 +47,9 @@ def test_analyze_prints_a_table() -> None:
         (["--vector", "L=1,2", "--vector", "X=3,4"], "has no camera 'X' (it has: L, R)"),
         (["--e-px", "-1"], "e_px: Input should be greater than or equal to 0"),
         (["--calibration", "nowhere.yaml"], "calibration file nowhere.yaml not found"),
+        (["--calibration", "papr"], "--calibration: no shipped calibration 'papr' (shipped: paper;"),
     ],
-    ids=["short-vector", "one-camera", "unknown-camera", "negative-e", "no-file"],
+    ids=["short-vector", "one-camera", "unknown-camera", "negative-e", "no-file", "no-name"],
 )
 def test_analyze_refuses_bad_input(args, message) -> None:
     if "--calibration" not in args:
@@ -56,6 +57,13 @@ def test_analyze_refuses_bad_input(args, message) -> None:
     res = run_cli("analyze", *args)
     assert res.returncode == 1
     assert message in res.stderr and "Traceback" not in res.stderr
+
+
+def test_analyze_defaults_to_the_shipped_papers_calibration(tmp_path) -> None:
+    # from a folder with no recipes/ in it: the default is found by name, not by a relative path
+    by_default = run_cli("analyze", "--json", cwd=tmp_path)
+    assert by_default.returncode == 0, by_default.stderr
+    assert by_default.json() == run_cli("analyze", "--json", "--calibration", str(PAPER)).json()
 
 
 def test_the_error_budget_uses_the_calibration_files_uncertainty(tmp_path) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import pty
+import re
 import select
 import signal
 import stat
@@ -160,7 +161,8 @@ def test_pause_between_steps_then_second_ctrl_c_aborts_with_every_device_closed(
     wait_for(run_dir, proc, started("sphere_L"))
     out = run_cli("ctl", str(run_dir), "pause")
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().endswith("paused before step 'hole_seen_L'") or "paused in step" in out.stdout
+    # where it holds depends on how fast this machine starts the ctl process: any safe point will do
+    assert re.fullmatch(r"\w+: paused (before|in) step '\w+(\[\d+\])?'", out.stdout.strip()), out.stdout
     proc.send_signal(signal.SIGINT)  # the second request to stop: abort
     assert proc.wait(timeout=60) == 130
     _count("pause (ctl) + abort (second Ctrl-C)")

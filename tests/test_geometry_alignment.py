@@ -1,4 +1,4 @@
-"""Planning the platform move (METHOD.md, Eqs. 10-12): the paper's alignment example, the exact
+"""Planning the platform move (docs/method.md, Eqs. 10-12): the paper's alignment example, the exact
 two-axis solution for both stackings, second iterations, limits and random cases."""
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def ry(deg: float) -> np.ndarray:
 
 
 def rotation(angles: tuple[float, float], stacking: Stacking) -> np.ndarray:
-    """The platform's rotation, written here from METHOD.md independently of the code."""
+    """The platform's rotation, written here from docs/method.md independently of the code."""
     return rx(angles[0]) @ ry(angles[1]) if stacking == "Rx.Ry" else ry(angles[1]) @ rx(angles[0])
 
 

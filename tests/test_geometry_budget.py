@@ -1,5 +1,5 @@
-"""The error budget of a pose measurement (plugins/geometry/budget.py) against METHOD.md's
-figures and sensitivities.
+"""The error budget of a pose measurement (plugins/geometry/budget.py) against the
+figures and sensitivities of docs/method.md.
 
 The paper's tube example uses the printed matrices (R_R corrected to 0.482) as printed, with a
 loose ``orthonormal_tol``, as tests/test_geometry_pose.py does; the sensitivities ("vertical
@@ -44,7 +44,7 @@ def nearest() -> tuple[CameraModel, CameraModel]:
 
 
 def vertical_hole(cams: tuple[CameraModel, CameraModel]) -> tuple[np.ndarray, np.ndarray]:
-    """Image vectors of a vertical hole seen from the sphere centre, 249.8 um long (METHOD)."""
+    """Image vectors of a vertical hole seen from the sphere centre, 249.8 um long (docs/method.md)."""
     v = np.array([0.0, 0.0, 249.8])
     return cams[0].world_to_image(v), cams[1].world_to_image(v)
 
@@ -68,14 +68,15 @@ def unit_directions(count: int, seed: int) -> np.ndarray:
 
 
 def test_the_papers_plus4_figure() -> None:
-    """METHOD: (16, -623) L, (-12, -660) R, +4 px on all four: 0.4349 deg (paper 0.4354)."""
+    """docs/method.md: (16, -623) L, (-12, -660) R, +4 px on all four: 0.4349 deg (paper 0.4354)."""
     assert shifted_error_deg(printed(), TUBE) == pytest.approx(0.4349, abs=0.0001)
     assert shifted_error_deg(printed(), TUBE, (4.0, 4.0, 4.0, 4.0)) == shifted_error_deg(printed(), TUBE)
     assert shifted_error_deg(printed(), TUBE, (0.0, 0.0, 0.0, 0.0)) == 0.0
 
 
 def test_the_worst_case_of_the_tube_example() -> None:
-    """METHOD: the worst case over the 16 sign combinations of +-4 px is 0.462 deg, above +4 on all four."""
+    """docs/method.md: the worst case over the 16 sign combinations of +-4 px is 0.462 deg, above
+    +4 on all four."""
     budget = error_budget(printed(), TUBE, samples=100)
     assert budget.worst_case_deg == pytest.approx(0.462, abs=0.001)
     assert budget.worst_case_deg == worst_case_error_deg(printed(), TUBE, 4.0)
@@ -85,7 +86,7 @@ def test_the_worst_case_of_the_tube_example() -> None:
 
 
 def test_point_noise_alone_gives_methods_sensitivity() -> None:
-    """METHOD: 0.1 px sigma on each point gives 0.013 deg mean pose error (vertical hole). With
+    """docs/method.md: 0.1 px sigma on each point gives 0.013 deg mean pose error (vertical hole). With
     the calibration exact the budget's point Monte-Carlo is pose.monte_carlo_error_deg itself
     (same draws for the same seed)."""
     cams = nearest()
@@ -103,8 +104,8 @@ def test_point_noise_alone_gives_methods_sensitivity() -> None:
 
 
 def test_a_rotation_error_of_01_deg_gives_methods_figures() -> None:
-    """METHOD: "a 0.1 deg error in one camera's rotation gives up to 0.10 deg, in both up to
-    0.14 deg".
+    """docs/method.md: a 0.1 deg error in one camera's rotation gives up to 0.10 deg, in both up
+    to 0.14 deg.
 
     What is compared: (1) "up to" is checked directly: a fixed 0.1 deg rotation of one camera
     (of both) about the worst of many axes, measured with measure_pose. (2) The budget's
@@ -141,7 +142,7 @@ def test_a_rotation_error_of_01_deg_gives_methods_figures() -> None:
 
 
 def test_a_one_percent_scale_error_gives_about_001_deg() -> None:
-    """METHOD: "a 1 % scale error on one axis about 0.01 deg". Checked directly (camera L's k_x
+    """docs/method.md: a 1 % scale error on one axis gives about 0.01 deg. Checked directly (camera L's k_x
     or k_y 1 % off; camera R's axes matter less here: its image vector is nearly along v) and
     as the budget's calibration-only mean for a 1 % sigma on L's k_x alone: sqrt(2/pi) times
     the fixed-error figure, the error being linear in the scale error."""
@@ -166,7 +167,7 @@ def test_a_one_percent_scale_error_gives_about_001_deg() -> None:
 
 def test_the_sources_combine() -> None:
     """Point noise and calibration errors together give more than either alone and less than
-    their sum; with sub-pixel points the calibration dominates (METHOD)."""
+    their sum; with sub-pixel points the calibration dominates (docs/method.md)."""
     cams = nearest()
     images = vertical_hole(cams)
     b = error_budget(cams, images, sigma_px=0.1, axis_sigma_deg=0.05, scale_sigma_pct=0.5, samples=8000)

@@ -1,6 +1,6 @@
 """Solving a camera's calibration from known moves (plugins/geometry/calibrate.py).
 
-All data are generated here from the orthographic model of METHOD.md, written out
+All data are generated here from the orthographic model of docs/method.md, written out
 independently of the code under test (and never with the project's simulator):
 ``u = u0' + n.p / k_x``, ``v = v0' + o.p / k_y``, ``f = f0 + a.p``, for a random proper rotation
 ``[n o a]``, scales 0.31 / 0.313 um/px and a 3x3x3 grid of tip positions +-50 um about a
@@ -341,7 +341,7 @@ def in_focal_plane(rot: np.ndarray, step: list[float]) -> np.ndarray:
 
 
 def test_two_moves_in_the_focal_plane_give_the_paper_calibration_exactly() -> None:
-    """METHOD: [k_x n, k_y o] = [m1 m2][d1 d2]^-1, a = n x o, for two known steps in the focal
+    """docs/method.md: [k_x n, k_y o] = [m1 m2][d1 d2]^-1, a = n x o, for two known steps in the focal
     plane (autofocus keeps the tip sharp): 30 um steps along manipulator x and z, kept in the
     focal plane of the paper's camera L."""
     rot = paper_camera()

@@ -1,8 +1,8 @@
-"""The camera model and the two-camera pose measurement (METHOD.md, Eqs. 1-5), against the
-paper's figures as METHOD.md recomputes them, exact round trips and a Monte-Carlo check of the
+"""The camera model and the two-camera pose measurement (docs/method.md, Eqs. 1-5), against the
+paper's figures as docs/method.md recomputes them, exact round trips and a Monte-Carlo check of the
 propagated uncertainty.
 
-METHOD.md's recomputed figures (0.4349 deg, the tube vector, hole 0.355 deg, worst cases 0.385
+The recomputed figures of docs/method.md (0.4349 deg, the tube vector, hole 0.355 deg, worst cases 0.385
 and 0.462 deg) come from the paper's matrices used as printed (R_R corrected to 0.482), not
 from their nearest rotations: those cameras are built here with a loose ``orthonormal_tol``.
 With the nearest rotations (the simulated bench's calibration) the same inputs give slightly
@@ -228,7 +228,7 @@ def test_point_sigmas_per_camera_and_per_point() -> None:
 
 
 def test_monte_carlo_for_a_vertical_hole_gives_methods_sensitivity() -> None:
-    """METHOD.md: 0.1 px sigma on each point gives 0.013 deg mean pose error (vertical hole)."""
+    """docs/method.md: 0.1 px sigma on each point gives 0.013 deg mean pose error (vertical hole)."""
     cams = cameras("nearest")
     v = np.array([0.0, 0.0, 249.8])
     images = (cams[0].world_to_image(v), cams[1].world_to_image(v))

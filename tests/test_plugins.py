@@ -105,17 +105,15 @@ def test_an_optional_device_field_is_checked_whichever_way_it_is_written(tmp_pat
 def test_a_plugin_named_with_p_that_its_entry_point_loaded_already_is_not_loaded_twice(monkeypatch) -> None:
     """An installed plugin is registered under its entry-point name; naming its module with
     ``-p`` as well (a developer's habit) must not fail with "already registered"."""
-    import pluggy
-    import toy_plugin
+    from importlib.metadata import EntryPoint
 
+    from microalign.engine import plugins as loading
     from microalign.engine.plugins import load_plugins
 
-    def entry_points(self, group, name=None):  # what an installed package's entry point does
-        self.register(toy_plugin, name="toy-entry-point")
-        return 1
-
+    # what an installed package's entry point is
+    installed = [EntryPoint(name="toy-entry-point", value="toy_plugin", group="microalign")]
     monkeypatch.delenv("MICROALIGN_DISABLE_PLUGIN_AUTOLOAD", raising=False)
-    monkeypatch.setattr(pluggy.PluginManager, "load_setuptools_entrypoints", entry_points)
+    monkeypatch.setattr(loading, "_entry_points", lambda: installed)
     plugins = load_plugins(["toy_plugin"])
     assert "toy.add" in plugins.registry.steps
     assert plugins.pm.get_plugin("toy_plugin") is None  # not registered a second time

@@ -278,6 +278,11 @@ def test_runs_leave_no_threads_behind(tmp_path: Path) -> None:
     before = (set(threading.enumerate()), process.num_threads())
     for run_id in ("run-a", "run-b"):
         drive(fake_run(tmp_path, run_id))
+    # a recording's native sink thread ends a moment after its file is closed (seen: up to ~0.5 s
+    # on a loaded machine): a thread that goes is not a leak, one still there after 10 s is
+    deadline = time.monotonic() + 10
+    while process.num_threads() > before[1] and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert (set(threading.enumerate()), process.num_threads()) == before
     assert not recorder._RUNS
 

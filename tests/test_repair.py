@@ -71,7 +71,9 @@ def test_a_killed_run_leaves_an_incomplete_record(killed: Path, rerun_env) -> No
 @pytest.fixture(scope="module")
 def repaired(killed: Path) -> tuple[Path, dict, list[dict]]:
     before = events(killed)
-    out = run_cli("repair", str(killed), "--json", timeout=300)
+    # named by a prefix of its run id, looked up under --logs as `show` does
+    prefix = killed.name.rsplit("-", 1)[1][:4]
+    out = run_cli("repair", prefix, "--logs", str(killed.parent), "--json", timeout=300)
     assert out.returncode == 0, out.stderr
     return killed, out.json(), before
 
@@ -148,8 +150,9 @@ def test_a_torn_last_event_is_set_aside(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("setup", "message"),
     [
-        ("none", "not a run folder (no events.jsonl)"),
-        ("finished", "the run ended (succeeded): nothing to repair"),
+        ("none", " is not a run folder: it holds neither events.jsonl nor summary.json"),
+        ("summary only", ": not a run folder (no events.jsonl)"),
+        ("finished", ": the run ended (succeeded): nothing to repair"),
     ],
 )
 def test_repair_refuses_what_is_not_a_killed_run(tmp_path: Path, setup: str, message: str) -> None:
@@ -157,7 +160,8 @@ def test_repair_refuses_what_is_not_a_killed_run(tmp_path: Path, setup: str, mes
     run_dir.mkdir()
     if setup == "finished":
         (run_dir / "events.jsonl").write_text('{"t_s": 0, "event": "run_created"}\n')
+    if setup != "none":
         (run_dir / "summary.json").write_text('{"status": "succeeded"}\n')
     out = run_cli("repair", str(run_dir))
     assert out.returncode == 1
-    assert out.stderr == f"error: {run_dir}: {message}\n"
+    assert out.stderr == f"error: {run_dir}{message}\n"

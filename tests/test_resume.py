@@ -78,7 +78,9 @@ def test_an_interrupted_run_resumes_into_the_same_record(interrupted, rerun_env)
     # the step the interrupt caught, or (caught between steps) the first that had not run
     order = [s["id"] for s in yaml.safe_load(ALIGN.read_text())["steps"] if "id" in s]
     failing = before["error"].get("step") or next(s for s in order if s not in before["steps"])
-    out = run_cli("run", "--resume", str(run_dir), "--json", timeout=300)
+    # named by a prefix of its run id, looked up under --logs as `show` does
+    prefix = run_dir.name.rsplit("-", 1)[1][:4]
+    out = run_cli("run", "--resume", prefix, "--logs", str(run_dir.parent), "--json", timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.json()["run_dir"] == str(run_dir)
     after = summary(run_dir)
@@ -172,7 +174,9 @@ def test_a_killed_run_resumes_after_repair(tmp_path: Path) -> None:
             2,
             "error: run --resume: the run's own recipe and mode are used",
         ),
-        (["--resume", "nowhere"], 1, "error: nowhere: not a run folder (no recipe.resolved.yaml)"),
+        (["--resume", "./nowhere"], 1, "error: nowhere: no such run folder"),
+        (["--resume", "docs"], 1, "error: docs is not a run folder: it holds neither events.jsonl nor"),
+        (["--resume", "nowhere", "--logs", "logs"], 1, "error: no run 'nowhere' under logs: not a path, nor"),
         ([], 2, "error: run: give a recipe file, or --resume RUN_DIR"),
     ],
 )

@@ -12,16 +12,21 @@ from datetime import datetime
 from pathlib import Path
 
 import pytest
+import yaml
 from support import run_cli
 
 from microalign.engine.console import format_value
 from microalign.engine.errors import MicroalignError
 from microalign.engine.runs import (
+    MAX_COLUMNS,
+    RunEntry,
     find_runs,
+    format_output,
     format_runs,
     resolve_run,
     run_folder,
     runs_json,
+    runs_table,
     select_runs,
 )
 from microalign.engine.show import show_json, show_run
@@ -131,18 +136,19 @@ def test_entries_hold_what_the_summaries_say(runs: Runs) -> None:
         assert (e.run_id, e.recipe, e.status) == (s["run_id"], s["recipe"], s["status"]), name
         assert (e.dry_run, e.emulated, e.duration_s) == (s["dry_run"], s["emulated"], s["duration_s"]), name
         assert e.started == local(s["started_wall"]), name
-        assert e.final_angle_deg == outputs.get("final_angle_deg"), name
+        assert e.outputs == outputs and list(e.outputs) == list(outputs), name  # declared order
         assert e.problem is None, name
     align = by_dir[runs.dir("align")]
     assert align.recipe == "align_tube_to_hole" and align.status == "succeeded" and align.dry_run
-    assert isinstance(align.final_angle_deg, float) and 0 <= align.final_angle_deg < 0.1
+    angle = align.outputs["final_angle_deg"]
+    assert isinstance(angle, float) and 0 <= angle < 0.1
     assert align.error is None
     failed = by_dir[runs.dir("failed")]
-    assert (failed.status, failed.dry_run, failed.error, failed.final_angle_deg) == (
+    assert (failed.status, failed.dry_run, failed.error, dict(failed.outputs)) == (
         "failed",
         False,
         BOOM,
-        None,
+        {"pos": 1.0},
     )
     assert by_dir[runs.dir("emulated")].emulated
 
@@ -163,7 +169,7 @@ def test_a_killed_run_with_a_torn_last_line_is_listed_incomplete(runs: Runs) -> 
         False,
     )
     assert e.started == datetime(2020, 1, 1, 12, 0, 0).astimezone()
-    assert (e.duration_s, e.final_angle_deg, e.error) == (1.25, None, None)  # up to the last whole event
+    assert (e.duration_s, e.outputs, e.error) == (1.25, {}, None)  # up to the last whole event
     assert e.problem == TORN
 
 
@@ -205,7 +211,7 @@ BROKEN = [
     Broken("events not UTF-8", {"events.jsonl": b"\xff\xfe\n"}, "incomplete", "slug", None, "events.jsonl: the first line is not an event"),
     Broken("empty summary", {"events.jsonl": CREATED, "summary.json": ""}, "unreadable", "from_event", 0.0, "summary.json is empty"),
     Broken("summary not an object", {"summary.json": "[1, 2]"}, "unreadable", "slug", None, "summary.json holds no run status"),
-    Broken("summary without events", {"summary.json": '{"status": "aborted", "outputs": {"final_angle_deg": "nan"}}'}, "aborted", "slug", extra={"final_angle_deg": "nan"}),
+    Broken("summary without events", {"summary.json": '{"status": "aborted", "outputs": {"final_angle_deg": "nan"}}'}, "aborted", "slug", extra={"outputs": {"final_angle_deg": "nan"}}),
 ]  # fmt: skip
 
 
@@ -271,30 +277,43 @@ def test_select_by_recipe_status_and_limit(runs: Runs) -> None:
 # ------------------------------------------------------------------ format_runs, runs_json
 def test_the_table(runs: Runs) -> None:
     entries = find_runs(runs.logs)
-    lines = format_runs(entries).splitlines()
-    cells = [re.split(r"\s{2,}", line.strip()) for line in lines]
-    assert cells[0] == ["started", "recipe", "status", "duration", "final angle", "run"]
+    t = runs_table(entries)
+    assert t.header[:4] == ("started", "recipe", "status", "duration") and t.header[-1] == "run"
+    outputs = t.header[4:-1]
+    row = {r[-1]: dict(zip(t.header, r, strict=True)) for r in t.rows}
     align = runs.summaries["align"]
-    row = {c[-1]: c for c in cells[1:6]}
-    assert row[runs.dir("align").name] == [
+    a = row[runs.dir("align").name]
+    assert [a[k] for k in ("started", "recipe", "status", "duration")] == [
         local(align["started_wall"]).strftime("%Y-%m-%d %H:%M:%S"),
         "align_tube_to_hole",
         "succeeded (dry run)",
         f"{align['duration_s']:.2f} s",
-        f"{align['outputs']['final_angle_deg']:.4f} deg",
-        runs.dir("align").name,
     ]
-    assert row[runs.dir("failed").name][1:5] == [
-        "toy_fails",
-        "failed",
-        f"{runs.summaries['failed']['duration_s']:.2f} s",
-        "-",
+    scalars = [k for k, v in align["outputs"].items() if isinstance(v, (int, float, str))]
+    assert [k for k in outputs if k in scalars] == [k for k in scalars if k in outputs]  # declared order
+    assert "hole_vector" not in outputs and "tube_vector" not in outputs  # vectors make no column
+    assert "pos" in outputs  # the output in the most runs (both toy_fails runs)
+    assert len(outputs) == min(MAX_COLUMNS, len(scalars) + 1)
+    assert t.left_out == [k for k in scalars if k not in outputs]
+    for name in outputs:
+        assert a[name] == (format_output(align["outputs"][name]) if name in align["outputs"] else "")
+    failed = row[runs.dir("failed").name]
+    assert [failed[k] for k in ("recipe", "status", "pos")] == ["toy_fails", "failed", "1"]
+    assert {failed[k] for k in outputs if k != "pos"} <= {""}  # not an output of toy_fails: blank
+    assert row[runs.dir("emulated").name]["status"] == "succeeded (emulated)"
+    killed = row[KILLED]
+    assert [killed[k] for k in t.header[:4]] == [
+        "2020-01-01 12:00:00",
+        "toy_killed",
+        "incomplete (dry run)",
+        "1.25 s",
     ]
-    assert row[runs.dir("emulated").name][2] == "succeeded (emulated)"
-    assert row[KILLED] == ["2020-01-01 12:00:00", "toy_killed", "incomplete (dry run)", "1.25 s", "-", KILLED]
-    assert row[CORRUPT][2] == "unreadable"
+    assert {killed[k] for k in outputs} == {""}  # no summary: no outputs
+    assert row[CORRUPT]["status"] == "unreadable"
+    lines = format_runs(entries).splitlines()
+    assert re.split(r"\s{2,}", lines[0]) == list(t.header)
     assert len({line.rindex(" ") for line in lines[:6]}) == 1  # the last column lines up
-    assert lines[6:] == [
+    assert lines[6:] == (["", f"{len(t.left_out)} more output column{'s' * (len(t.left_out) != 1)} left out ({', '.join(t.left_out)}): `--recipe NAME` narrows the list, `--columns a,b` picks the columns"] if t.left_out else []) + [
         "",
         "problems:",
         f"  {KILLED}: {TORN}",
@@ -302,14 +321,198 @@ def test_the_table(runs: Runs) -> None:
     ]  # fmt: skip
 
 
-def test_a_narrow_table_shows_run_ids_and_cuts_recipes(runs: Runs) -> None:
+def test_a_narrow_table_shows_run_ids_cuts_recipes_then_drops_columns(runs: Runs) -> None:
     entries = find_runs(runs.logs)[:3]
     wide = format_runs(entries).splitlines()
     narrow = format_runs(entries, width=85).splitlines()
-    assert max(map(len, wide)) > 85 >= max(map(len, narrow))
-    assert [line.split()[-1] for line in narrow[1:]] == [e.run_id for e in entries]
-    assert "align_t…" in format_runs(entries, width=70)
+    assert max(map(len, wide)) > 85 >= max(map(len, narrow[:4]))
+    assert [line.split()[-1] for line in narrow[1:4]] == [e.run_id for e in entries]
+    at70 = format_runs(entries, width=70).splitlines()[:4]
+    assert max(map(len, at70)) <= 70 and "align_tube_to_hole" not in "".join(at70)  # cut as needed
+    assert "align_t…" in format_runs(entries, width=40)  # and no shorter than 8
     assert format_runs(entries, width=500) == "\n".join(wide)
+    kept = runs_table(entries, width=85)
+    assert len(kept.header) < len(runs_table(entries).header)
+    assert narrow[-1].startswith(f"{len(kept.left_out)} more output column")
+    assert "pos" in kept.header  # the columns present in the fewest runs go first
+    bare = runs_table(entries, width=20)
+    assert bare.header == ("started", "recipe", "status", "duration", "run")  # never the fixed ones
+    named = runs_table(entries, width=20, columns=["pos"])
+    assert named.header[4:-1] == ("pos",) and named.left_out == []  # named columns stay
+
+
+# ------------------------------------------------------------------ the output columns
+OUTPUTS = """
+    name: toy_outputs
+    vars:
+      fail: false
+    devices:
+      stage: {use: toy.stage}
+    steps:
+      - id: m
+        use: toy.move
+        with: {stage: stage, position_um: 1234.5678}
+      - id: boom
+        use: toy.fail
+        when: ${vars.fail}
+      - id: a
+        use: toy.add
+        with: {a: 0.000123456}
+    outputs:
+      position_um: ${m.position_um}
+      vector: ${m.vector}
+      ok: ${m.ok}
+      label: ${m.label}
+      small: ${a.sum}
+      note: "a string longer than thirty-two characters: ${a.sum}"
+      count: ${a.count}
+"""
+SCALARS = ("position_um", "ok", "label", "small", "count")
+"""toy_outputs' outputs that make columns, in its declared order: not the vector, not the long note."""
+
+
+@dataclass(frozen=True)
+class Outs:
+    logs: Path
+    dirs: dict[str, Path]
+    """ok and failed (toy_outputs, failed before ``a``), hello (no outputs)."""
+
+    def entry(self, name: str) -> RunEntry:
+        return next(e for e in find_runs(self.logs) if e.run_dir == self.dirs[name])
+
+
+@pytest.fixture(scope="module")
+def outs(tmp_path_factory: pytest.TempPathFactory) -> Outs:
+    tmp = tmp_path_factory.mktemp("outs")
+    recipe = tmp / "toy_outputs.yaml"
+    recipe.write_text(textwrap.dedent(OUTPUTS))
+    commands = {
+        "ok": ("run", str(recipe)),
+        "failed": ("run", str(recipe), "--set", "vars.fail=true"),
+        "hello": ("run", "docs/examples/hello.yaml"),
+    }
+    logs = tmp / "logs"
+    with ThreadPoolExecutor(len(commands)) as pool:
+        done = {
+            k: pool.submit(run_cli, *c, "--no-rrd", "--json", "--logs", str(logs))
+            for k, c in commands.items()
+        }
+    outs = {k: f.result() for k, f in done.items()}
+    assert [outs[k].returncode for k in commands] == [0, 1, 0], {k: o.stderr for k, o in outs.items()}
+    return Outs(logs, {k: Path(o.json()["run_dir"]) for k, o in outs.items()})
+
+
+def test_the_columns_are_the_declared_scalar_outputs(outs: Outs) -> None:
+    ok, failed = outs.entry("ok"), outs.entry("failed")
+    declared = list(yaml.safe_load((ok.run_dir / "recipe.resolved.yaml").read_text())["outputs"])
+    assert declared == ["position_um", "vector", "ok", "label", "small", "note", "count"]
+    assert list(ok.outputs) == declared
+    t = runs_table([ok, failed])
+    assert t.header[4:-1] == SCALARS and t.left_out == []
+    assert [r[4:-1] for r in t.rows] == [
+        ("1235", "true", "stage", "0.0001235", "1"),  # numbers to 4 significant digits
+        ("1235", "true", "stage", "-", "-"),  # the failed run's outputs that have no value
+    ]
+    assert t.right == {3, 4, 7, 8}  # duration and the numbers
+    lines = format_runs([ok, failed]).splitlines()
+    assert len(lines) == 3 and len(lines[1]) == len(lines[2])  # every column filled
+    for name in ("position_um", "small", "count"):  # numbers line up on the right
+        end = lines[0].index(name) + len(name)
+        assert {line[end - 1] for line in lines[1:]} != {" "} and all(line[end] == " " for line in lines)
+
+
+def test_runs_of_several_recipes_get_the_union_of_their_columns(outs: Outs, runs: Runs) -> None:
+    ok, failed, hello = (outs.entry(k) for k in ("ok", "failed", "hello"))
+    t = runs_table([hello, ok, failed])
+    assert t.header[4:-1] == SCALARS and t.rows[0][4:-1] == ("",) * 5  # hello has no outputs: blank
+    align, toy = (
+        next(e for e in find_runs(runs.logs) if e.run_dir == runs.dir(k)) for k in ("align", "failed")
+    )
+    align_scalars = [k for k, v in align.outputs.items() if isinstance(v, (int, float, str))]
+    assert len(SCALARS) + len(align_scalars) + 1 > MAX_COLUMNS
+    t = runs_table([ok, failed, align, toy])
+    # toy_outputs' five are in two runs each: kept; then the first one of the rest
+    assert t.header[4:-1] == (*SCALARS, align_scalars[0])
+    assert t.left_out == [*align_scalars[1:], "pos"]
+    row = {r[-1]: dict(zip(t.header, r, strict=True)) for r in t.rows}
+    assert row[align.run_dir.name]["label"] == "" and row[ok.run_dir.name][align_scalars[0]] == ""
+    assert row[align.run_dir.name][align_scalars[0]] == format_output(align.outputs[align_scalars[0]])
+    text = format_runs([ok, failed, align, toy]).splitlines()
+    n = len(t.left_out)
+    assert text[-2:] == [
+        "",
+        f"{n} more output columns left out ({', '.join(t.left_out[:6])}{f' and {n - 6} more' if n > 6 else ''}): "
+        "`--recipe NAME` narrows the list, `--columns a,b` picks the columns",
+    ]
+    picked = runs_table([ok, failed, align, toy], columns=["pos", "final_angle_deg", "count"])
+    assert picked.header[4:-1] == ("pos", "final_angle_deg", "count") and picked.left_out == []
+    assert [r[4:-1] for r in picked.rows] == [
+        ("", "", "1"),
+        ("", "", "-"),
+        ("", format_output(align.outputs["final_angle_deg"]), ""),
+        ("1", "", ""),
+    ]
+
+
+@pytest.mark.parametrize(
+    ("value", "cell"),
+    [
+        (0.123456, "0.1235"),
+        (-12345.678, "-1.235e+04"),
+        (3, "3"),
+        (12345678, "1.235e+07"),
+        (1.0, "1"),
+        ("nan", "nan"),
+        (True, "true"),
+        (None, "-"),
+        ("1280 x 960", "1280 x 960"),
+        ("x" * 40, "x" * 31 + "…"),
+        ([1, 2, 3], "(3 values)"),
+        ({"a": 1}, "(table)"),
+    ],
+)
+def test_output_cells(value: object, cell: str) -> None:
+    assert format_output(value) == cell
+
+
+def test_the_runs_command_shows_output_columns(outs: Outs) -> None:
+    out = run_cli("runs", "--logs", str(outs.logs))
+    assert out.returncode == 0, out.stderr
+    head, *rows = out.stdout.splitlines()
+    assert head.split() == ["started", "recipe", "status", "duration", *SCALARS, "run"]
+    by_run = {row.split()[-1]: row.split() for row in rows}
+    assert set(by_run) == {d.name for d in outs.dirs.values()}
+    hello = by_run[outs.dirs["hello"].name]
+    assert hello[2:4] == ["hello", "succeeded"] and len(hello) == 7  # started (2), duration (2): no outputs
+    assert by_run[outs.dirs["failed"].name][3:4] + by_run[outs.dirs["failed"].name][-6:-1] == [
+        "failed",
+        *("1235", "true", "stage", "-", "-"),
+    ]
+    picked = run_cli("runs", "--logs", str(outs.logs), "--columns", "count, label")
+    assert picked.stdout.splitlines()[0].split() == [
+        "started",
+        "recipe",
+        "status",
+        "duration",
+        "count",
+        "label",
+        "run",
+    ]
+    none = run_cli("runs", "--logs", str(outs.logs), "--columns", "")
+    assert none.stdout.splitlines()[0].split() == ["started", "recipe", "status", "duration", "run"]
+    bad = run_cli("runs", "--logs", str(outs.logs), "--columns", "count,cuont")
+    assert (bad.returncode, bad.stdout) == (2, "")
+    assert bad.stderr == (
+        "error: --columns 'count,cuont': no listed run has an output 'cuont'; their outputs are "
+        "position_um, vector, ok, label, small, note, count\n"
+    )
+    as_json = json.loads(run_cli("runs", "--logs", str(outs.logs), "--recipe", "toy", "--json").stdout)
+    by_dir = {d["run_dir"]: d["outputs"] for d in as_json}
+    assert by_dir == {
+        str(outs.dirs[k]): json.loads((outs.dirs[k] / "summary.json").read_text())["outputs"]
+        for k in ("failed", "ok")
+    }
+    assert by_dir[str(outs.dirs["ok"])]["vector"] == [0.0, 0.0, 1.0]  # every output, lists too
 
 
 def test_no_runs(tmp_path: Path) -> None:
@@ -334,7 +537,7 @@ def test_runs_json(runs: Runs) -> None:
         "dry_run": True,
         "emulated": False,
         "duration_s": s["duration_s"],
-        "final_angle_deg": s["outputs"]["final_angle_deg"],
+        "outputs": s["outputs"],
         "error": None,
         "problem": None,
     }
@@ -475,10 +678,14 @@ def test_the_runs_and_show_commands(runs: Runs) -> None:
     table = run_cli("runs", "--logs", str(runs.logs), "--status", "succeeded")
     assert table.returncode == 0, table.stderr
     lines = table.stdout.splitlines()
-    assert lines[0].split() == ["started", "recipe", "status", "duration", "final", "angle", "run"]
-    final = runs.summaries["align"]["outputs"]["final_angle_deg"]
-    assert any("align_tube_to_hole" in line and f"{final:.4f} deg" in line for line in lines)
+    assert lines[0].split()[:4] == ["started", "recipe", "status", "duration"]
     assert not any("toy_fails" in line and "failed" in line for line in lines)
+    align = run_cli("runs", "--logs", str(runs.logs), "--recipe", "align")
+    head, line = align.stdout.splitlines()
+    assert head.split()[4] == "initial_angle_deg" and "final_angle_deg" in head.split()
+    final = runs.summaries["align"]["outputs"]["final_angle_deg"]
+    assert line.startswith(local(runs.summaries["align"]["started_wall"]).strftime("%Y-%m-%d %H:%M:%S"))
+    assert f"  {format_output(final)}  " in line
     listed = run_cli("runs", "--logs", str(runs.logs), "-n", "2", "--json")
     assert len(json.loads(listed.stdout)) == 2
     run_id = runs.summaries["align"]["run_id"]

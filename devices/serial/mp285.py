@@ -1,6 +1,6 @@
 """The Sutter MP-285 manipulator (``sutter.mp285``): wire encoding, reply parsing, the driver.
 
-The wire facts are those of ../shared/PROTOCOLS.md: 9600 baud 8N1, binary little-endian, every
+The wire facts are those of Sutter's MP-285 manual: 9600 baud 8N1, binary little-endian, every
 command ends in CR, positions in microsteps of 0.04 um. The pure functions here (``encode_*``,
 ``parse_*``, :func:`reply_error`) know nothing of ports; :class:`MP285` sends them through a
 :class:`~microalign.devices.serial.transport.SerialLink`, one command at a time, input flushed

@@ -1,5 +1,5 @@
 """The Zaber ASCII wire and one axis of a daisy chain: the pure functions (:func:`checksum`,
-:func:`encode_command`, :func:`parse_reply`), the flag and rejection tables of PROTOCOLS.md, and
+:func:`encode_command`, :func:`parse_reply`), the flag and rejection tables of the protocol, and
 :class:`ZaberAxis`, which makes one exchange at a time on a shared link and matches its reply by
 device, axis and message id. The devices built on it are in :mod:`microalign.devices.serial.zaber`.
 """
@@ -53,7 +53,7 @@ FLAG_MEANINGS: dict[str, str] = {
     "NC": "manual control",
     "NR": "value rounded",
 }
-"""The warning flags of PROTOCOLS.md: F fault, W warning, N notice."""
+"""The warning flags of Zaber's ASCII protocol: F fault, W warning, N notice."""
 REJECTIONS: dict[str, str] = {
     "BADCOMMAND": "the device does not know this command",
     "BADDATA": "a value is missing, malformed or out of range",

@@ -3,7 +3,7 @@ of the sim devices' ``fault:`` knob.
 
 Units are in the names; vectors are in the manipulator frame M and normalised on input (a zero
 vector is refused); ranges are ``(low, high)``. The true calibration defaults to the paper's
-matrices (METHOD.md) with R_R's typo corrected (0.0482 -> 0.482), each replaced by its nearest
+matrices (docs/method.md) with R_R's typo corrected (0.0482 -> 0.482), each replaced by its nearest
 proper rotation (SVD polar factor), and the printed scales.
 """
 

@@ -1,6 +1,6 @@
 """The snapshot the renderer draws, the projection, and the blur primitives it is built from.
 
-Conventions (METHOD.md): a camera's rotation columns ``n, o, a`` are unit vectors in the
+Conventions (docs/method.md): a camera's rotation columns ``n, o, a`` are unit vectors in the
 manipulator frame M; a point ``p`` (um, M) images at ``u = u0 + m n.(p - p_c)/k_x``,
 ``v = v0 + m o.(p - p_c)/k_y`` at depth ``z = a.(p - p_c)``. ``m = 1`` (orthographic) unless a
 perspective distance ``D`` is set; then ``m = D/(D + z)`` at each object's reference depth (sphere
@@ -79,10 +79,11 @@ class Optics:
         """``D/(D + z)``; 1 when orthographic."""
         return 1.0 if math.isinf(self.perspective_um) else self.perspective_um / (self.perspective_um + z_um)
 
-    def sigma_um(self, dz_um: NDArray[np.floating] | float, pix_var: float) -> NDArray[np.float64]:
-        """Gaussian blur sigma (um) of a point ``dz_um`` from the focal plane."""
-        dz = np.asarray(dz_um, dtype=np.float64)
-        return np.sqrt(self.sigma0_um**2 + pix_var + (self.beta * dz) ** 2)
+    def sigma_um(self, dz_um: NDArray[np.floating] | float, pix_var: float) -> NDArray[np.floating]:
+        """Gaussian blur sigma (um) of a point ``dz_um`` from the focal plane (in its dtype)."""
+        dz = np.asarray(dz_um)
+        sigma: NDArray[np.floating] = np.sqrt(self.sigma0_um**2 + pix_var + (self.beta * dz) ** 2)
+        return sigma
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """The simulated bench's world: the scene's parameters, the state of every axis, ground truth.
 
-Frames and units (METHOD.md): every position is in um and every vector a unit vector in the
+Frames and units (docs/method.md): every position is in um and every vector a unit vector in the
 manipulator frame M (x, y horizontal, z up); angles are degrees. The sphere sits on a two-axis
 platform turning it by ``R = Rx(theta_x) @ Ry(theta_y)`` (stacking ``"Rx.Ry"``) or
 ``Ry(theta_y) @ Rx(theta_x)`` (``"Ry.Rx"``), right-handed, about the rotation centre (the sphere

@@ -1,7 +1,7 @@
 # docs/examples/sphere_centre.yaml
 # Camera L: focus on the sphere's equator, find its silhouette, fit a circle in micrometres.
 name: sphere_centre
-calibration: ../../recipes/calibration/paper.yaml    # relative to this file's folder
+calibration: paper         # shipped with microalign; a file would be ./my_bench.yaml
 devices:
   bench: {use: sim.bench, with: {seed: 1}}
   cam_L: {use: sim.camera, with: {camera: L}}

@@ -1,4 +1,4 @@
-"""Turning the platform so that the hole points along the tube (METHOD.md, Eqs. 10-12).
+"""Turning the platform so that the hole points along the tube (docs/method.md, Eqs. 10-12).
 
 Convention: the platform turns the sample by ``R(theta_x, theta_y)`` from its zero position,
 ``Rx(theta_x) @ Ry(theta_y)`` for stacking ``"Rx.Ry"`` and ``Ry(theta_y) @ Rx(theta_x)`` for

@@ -1,7 +1,7 @@
-"""The error budget of a two-camera pose measurement (METHOD.md, "The paper's figures" and
-"Sensitivities").
+"""The error budget of a two-camera pose measurement (docs/method.md, "The paper's figures,
+corrected and recomputed" and "Sensitivities").
 
-Inputs are METHOD's: two calibrated cameras (L, R) and the measured image vectors
+Inputs are those of Eqs. 1-5: two calibrated cameras (L, R) and the measured image vectors
 ``d_c = (du, dv)`` px (from the start point's image to the end point's, as
 :func:`~microalign.plugins.geometry.pose.measure_pose` takes them). Every figure is the angle,
 in degrees, between the nominal direction ``v0`` (Eqs. 1-5 with the nominal cameras and image
@@ -151,7 +151,7 @@ def shifted_error_deg(
     shift_px: tuple[float, float, float, float] = (4.0, 4.0, 4.0, 4.0),
 ) -> float:
     """The angle (deg) between the direction measured from ``image_vectors_px`` and from the
-    same with ``shift_px = (du_L, dv_L, du_R, dv_R)`` px added (METHOD's "+4 px on all four"
+    same with ``shift_px = (du_L, dv_L, du_R, dv_R)`` px added (the paper's "+4 px on all four"
     example: 0.4349 deg for the paper's tube). Both measurements pass :func:`measure_pose`'s
     checks."""
     shift = np.asarray(shift_px, dtype=np.float64)

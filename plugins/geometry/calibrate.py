@@ -1,4 +1,4 @@
-"""One camera's calibration from known manipulator moves (METHOD.md, "Frames and calibration").
+"""One camera's calibration from known manipulator moves (docs/method.md, "Calibration").
 
 Frames and units: manipulator positions ``p`` are um in the manipulator frame M; image positions
 ``(u, v)`` are px; focus-stage readings ``f`` are um along the camera's own optical axis. The

@@ -1,4 +1,4 @@
-"""Orthographic camera models, rotations and angles (METHOD.md, "Frames and calibration").
+"""Orthographic camera models, rotations and angles (docs/method.md, "Frames and conventions").
 
 Frames: every vector is a numpy array in the manipulator frame M (x, y horizontal, z up), in um
 for displacements and unit-free for directions. Camera c has the rotation ``^M R_c = [n o a]``

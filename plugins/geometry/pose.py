@@ -1,4 +1,4 @@
-"""A direction in M from its image vectors in two cameras (METHOD.md, Eqs. 1-5).
+"""A direction in M from its image vectors in two cameras (docs/method.md, Eqs. 1-5).
 
 Each camera c sees the measured segment as an image vector ``d_c = (du, dv)`` px, taken FROM
 the start point TO the end point, in the direction the result must point: for the hole from the
@@ -11,7 +11,7 @@ way.) Then, per camera,
 
 and the segment lies in both planes, so its direction is ``v ~ N_L x N_R`` (Eqs. 3 and 5).
 
-Sign (METHOD.md, "Sign convention"): ``v`` is oriented so that its projection onto camera L's
+Sign (docs/method.md, "Sign convention"): ``v`` is oriented so that its projection onto camera L's
 image, ``(n.v / k_x, o.v / k_y)`` px, has a positive dot product with ``d_L``; the same must hold
 in camera R, or the cameras disagree and the measurement is refused. So is a pair of planes
 closer than ``min_plane_angle_deg``: their intersection is then ill-conditioned.

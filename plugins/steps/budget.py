@@ -20,7 +20,7 @@ from microalign.engine import StepContext, hookimpl, step
 from microalign.plugins.steps.common import Model, Pixel, camera_model, load_calibration_cached
 
 PAPER_TUBE: dict[str, Pixel] = {"L": (16.0, -623.0), "R": (-12.0, -660.0)}
-"""The paper's tube example (METHOD.md): its image vectors in cameras L and R, px."""
+"""The paper's tube example (docs/method.md): its image vectors in cameras L and R, px."""
 
 
 class BudgetView(Model):

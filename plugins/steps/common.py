@@ -124,7 +124,7 @@ def load_calibration_cached(ctx: StepContext, *, as_written: bool = False) -> Ca
     if path is None:
         raise MicroalignError(
             f"step {ctx.step.id!r} needs the cameras' calibration: give the recipe a top-level "
-            "`calibration: FILE` (recipes/calibration/paper.yaml is the paper's)"
+            "`calibration: paper` (the paper's, shipped) or `calibration: ./FILE`"
         )
     version = (path, path.stat().st_mtime_ns)
     cal = _load(*version, as_written)

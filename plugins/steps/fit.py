@@ -3,7 +3,7 @@
 Fits are done in micrometres when the camera's scales are known (``calibration:`` or
 ``scale_um_per_px:``): the sphere is a circle in micrometres but an ellipse of axis ratio 0.99
 in pixels, and a circle fitted in pixels to its 100 deg arc puts the centre pixels off
-(METHOD.md). Circles: Hyper (unbiased algebraic) refined by geometric least squares; ellipses:
+(docs/method.md). Circles: Hyper (unbiased algebraic) refined by geometric least squares; ellipses:
 direct (Halir-Flusser) refined by orthogonal distances; lines: total least squares; each
 optionally inside RANSAC. Results are reported in pixels (centres) and micrometres (sizes).
 """

@@ -2,7 +2,7 @@
 
 For the hole the image vector runs from the sphere centre's image to the hole centre's; for
 the tube from the point nearer the tip to the one nearer the body. The result is oriented by
-METHOD.md's convention from the images themselves, comes with the angle between the two
+the convention of docs/method.md from the images themselves, comes with the angle between the two
 planes (a small one means an ill-conditioned measurement, which is refused) and a 1-sigma
 uncertainty propagated from the points' uncertainties. The vector is drawn in ``/world``.
 """

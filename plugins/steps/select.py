@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -41,7 +41,12 @@ DEFAULT_STACKS: dict[str, list[float]] = {
 
 class SelectParams(Model):
     camera: Annotated[str, DeviceRef(Camera)] = Field(description="The camera to grab from.")
-    detector: Detector = Field(description="sphere_edge, hole, tube, or manual.")
+    detector: Detector = Field(
+        # from the Literal itself, so that a new detector cannot be left out
+        description="How the points are found: "
+        + ", ".join(get_args(Detector)[:-1])
+        + f" or {get_args(Detector)[-1]}."
+    )
     label: str | None = Field(None, description="What the points belong to (default: the detector).")
     calibration: str | None = Field(
         None, description="The camera's name in the calibration file (for its um/px scales)."
@@ -49,7 +54,8 @@ class SelectParams(Model):
     scale_um_per_px: Pixel | None = Field(None, description="(k_x, k_y) instead of the calibration's.")
     region: Region | None = Field(None, description="Where the detector looks.")
     stage: Annotated[str, DeviceRef(FocusStage)] | None = Field(
-        None, description="The camera's focus stage (hole and tube: the stack is taken with it)."
+        None,
+        description="The camera's focus stage (hole_position, hole and tube: the stack is taken with it).",
     )
     center_um: float | None = Field(
         None, description="Stage position the stack's offsets are taken from; default: where the stage is."

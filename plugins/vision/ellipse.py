@@ -232,7 +232,7 @@ def fit_ellipse(
     """Fit an ellipse to ``(N, 2)`` points, ``N >= 5``.
 
     ``"direct"``: Halir-Flusser on normalised points (biased towards small eccentric ellipses on
-    short arcs; METHOD.md). ``"geometric"``: Levenberg-Marquardt on the orthogonal distances,
+    short arcs; docs/method.md). ``"geometric"``: Levenberg-Marquardt on the orthogonal distances,
     parametrised by centre, half axes and angle, seeded with the direct fit. RANSAC as in
     :func:`fit_circle`, over 5-point conics, scored by Sampson distance ``Q(p) / |grad Q(p)|``.
     """

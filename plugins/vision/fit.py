@@ -1,7 +1,7 @@
 """Circle, ellipse and line fits to 2-D points, with honest uncertainties and optional RANSAC.
 
 Points are an ``(N, 2)`` array of ``(x, y)`` in any one unit (px, or um after scaling edge points
-by ``(k_x, k_y)``: METHOD.md says to fit round objects in um). Every fit first moves the points to
+by ``(k_x, k_y)``: round objects are round in um, docs/method.md). Every fit first moves the points to
 their centroid and divides by their RMS distance from it, so that far-shifted or tiny-scale data
 are solved at unit scale, then checks the rank of what it solves. Results come back in the
 points' units.

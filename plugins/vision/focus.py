@@ -3,7 +3,7 @@
 Images are row-major ``(v, u)`` arrays (``H, W``); a region of interest is the half-open pixel box
 ``(u0, v0, u1, v1)``. Positions are focus-stage readings in um.
 
-The search's model of a focus curve (a sharp edge, METHOD.md): the defocus blur is
+The search's model of a focus curve (a sharp edge): the defocus blur is
 ``sigma(z)^2 = s0^2 + beta^2 (z - z0)^2``, and a gradient measure of a blurred edge goes as
 ``1 / sigma``, so
 
@@ -100,7 +100,7 @@ def focus_measure(
     ``smooth_px`` > 0 blurs with a Gaussian of that sigma (px) first. Pixel noise adds its own
     variance to the gradient measures, a floor under the focus curve that lowers its contrast;
     smoothing lowers the floor but also the peak's sharpness. Laplacian-family measures amplify
-    noise most and go flat on a sparse silhouette (METHOD.md).
+    noise most and go flat on a sparse silhouette.
     """
     crop, m, scale = _crop(image, roi, mask)
     if smooth_px > 0:

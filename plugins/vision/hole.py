@@ -2,7 +2,7 @@
 
 The hole is seen obliquely (its axis some 50-60 deg from each optical axis), so its rim images
 as an ellipse of axis ratio about 0.5 to 0.6 and spans some 16 um of depth, several depths of
-field: no single frame shows it all sharp (METHOD.md). The rim is a thin dark line centred on
+field: no single frame shows it all sharp (docs/method.md). The rim is a thin dark line centred on
 the projected rim circle, whose centre is the image of the hole centre A. Nearby, and fainter,
 lies the line of the bore's bottom edge, displaced along the hole's projected axis.
 

@@ -3,7 +3,7 @@
 Pixel conventions: images are row-major ``(v, u)`` arrays; pixel centres are at integer
 ``(u, v)``, so the centre of the top-left pixel is ``(0, 0)``. Rays are laid out in micrometres
 (``x = u k_x``, ``y = v k_y``) because the objects are round in micrometres, not in pixels
-(METHOD.md: with k_x = 0.310 and k_y = 0.313 a sphere is an ellipse of axis ratio 0.99 in px).
+(docs/method.md: with k_x = 0.310 and k_y = 0.313 a sphere is an ellipse of axis ratio 0.99 in px).
 """
 
 from __future__ import annotations

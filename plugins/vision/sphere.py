@@ -1,8 +1,8 @@
 """Sub-pixel points on the sphere's silhouette.
 
 In transmitted light the sphere's edge is a dark refraction band; the silhouette is the band's
-*outer* side, the step from the bright background to the band (METHOD.md, "What makes the
-automatic version hard"). :func:`find_sphere_edge` finds that step along rays normal to a rough
+*outer* side, the step from the bright background to the band (docs/method.md, "What makes
+the automatic version hard"). :func:`find_sphere_edge` finds that step along rays normal to a rough
 circle and returns one point per ray. Geometry is done in micrometres (``x = u k_x``,
 ``y = v k_y``), where the silhouette is a circle; the points are returned in pixels ``(u, v)``.
 

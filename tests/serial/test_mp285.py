@@ -1,7 +1,7 @@
 """The Sutter MP-285 driver against its emulator, over real pseudo-terminals.
 
 The emulator moves a real simulated manipulator, so a move's effect is checked on the bench;
-every fault of PROTOCOLS.md's list is injected and must give a DeviceError that names the
+every fault the MP-285 can show (docs/hardware.md) is injected and must give a DeviceError that names the
 device, the command and the bytes that came back, within the bounded wait.
 """
 

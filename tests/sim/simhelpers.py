@@ -110,7 +110,7 @@ def npdf(x: np.ndarray) -> np.ndarray:
 
 
 def project_truth(cam: dict[str, Any], p_um: np.ndarray) -> tuple[float, float, float]:
-    """``(u, v, depth)`` of ``p_um`` (M) from a camera's truth entry, written from METHOD.md."""
+    """``(u, v, depth)`` of ``p_um`` (M) from a camera's truth entry, written from docs/method.md."""
     r = np.asarray(cam["rotation"])
     n, o, a = r[:, 0], r[:, 1], r[:, 2]
     d = np.asarray(p_um, dtype=float) - np.asarray(cam["origin_um"])

@@ -73,7 +73,7 @@ def test_truth_is_json_with_unit_vectors(rig: Rig) -> None:
     truth = json.loads(json.dumps(rig.truth()))
     for key in ("hole_vector_initial", "hole_vector_final", "tube_vector"):
         assert math.isclose(np.linalg.norm(truth[key]), 1.0, abs_tol=1e-12)
-    assert truth["hole_tube_angle_deg"] == pytest.approx(7.555, abs=0.001)  # METHOD.md
+    assert truth["hole_tube_angle_deg"] == pytest.approx(7.555, abs=0.001)  # docs/method.md
     for cam in truth["cameras"].values():
         for key in (
             "sphere_centre_px",

@@ -1,4 +1,4 @@
-"""Rendered geometry against analytic projections (METHOD.md conventions, computed here from the
+"""Rendered geometry against analytic projections (docs/method.md conventions, computed here from the
 truth's calibration): silhouette edge points, the hole rim's centre, platform rotations."""
 
 from __future__ import annotations

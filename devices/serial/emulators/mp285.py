@@ -1,6 +1,6 @@
 """An MP-285 controller on a pseudo-terminal, moving a :class:`Manipulator` (the simulated one).
 
-It answers the commands of ../shared/PROTOCOLS.md byte for byte: ``c`` (13 bytes), ``s`` (33),
+It answers the commands of the MP-285's serial interface byte for byte: ``c`` (13 bytes), ``s`` (33),
 ``m`` with its 12 binary bytes (CR when the move has finished, after ``distance / speed`` times
 ``time_scale``), ``V``, ``a``/``b``, ``n``, ``o``, ``r`` and the interrupt byte 0x03. Any byte
 arriving during a move interrupts it, as on the real controller: the move stops where it is and

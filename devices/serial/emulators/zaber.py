@@ -9,7 +9,7 @@ until then) and moves the backend when it completes. The wire formatting here is
 independently of the driver in ``devices/serial/zaber.py``, so a bug in one is not mirrored in
 the other.
 
-Behaviour modelled on the ASCII protocol manual (see PROTOCOLS.md):
+Behaviour modelled on Zaber's ASCII protocol manual:
 
 - address 0 is a broadcast (every device answers, in address order); a command for an address
   that is not on the chain gets no answer; axis 0 is the whole device (``get pos`` answers every
@@ -26,7 +26,7 @@ Behaviour modelled on the ASCII protocol manual (see PROTOCOLS.md):
   backend refuses while it reports a flag (a simulated stall) leaves the axis where it was with
   that flag (so the driver sees ``FS``), any other refusal sets FE;
 - a command carrying a checksum (``:CC``) is verified; one whose checksum is wrong is dropped
-  without a reply [?: the manual's behaviour is not in PROTOCOLS.md]. Replies carry checksums
+  without a reply [?: what a real device does here is not confirmed]. Replies carry checksums
   when the emulator is built with ``checksums=True`` (as a device with ``comm.checksum 1``).
 
 Faults (:class:`~microalign.devices.serial.emulators.pty.Fault`) are matched on the command's
