@@ -125,6 +125,10 @@ def locate_hole(
     return (cu, cv), box_out
 
 
+RIM_SIZE_TOLERANCE = 0.2
+"""How far (as a fraction) the rim's major half-axis may be from the hole's radius."""
+
+
 def find_hole_rim(
     frames: Sequence[NDArray[np.generic]],
     *,
@@ -203,6 +207,15 @@ def find_hole_rim(
         ellipse = _robust_ellipse(pts_um[good], r_um)
 
     (cx, cy), (a, b), angle = ellipse
+    # A circle seen from any side projects to an ellipse whose major half-axis is its radius:
+    # a ring of another size is something else (a tube's tip end, a dust ring, the bore's edge).
+    if not (1 - RIM_SIZE_TOLERANCE) * r_um <= a <= (1 + RIM_SIZE_TOLERANCE) * r_um:
+        raise MeasurementError(
+            f"hole: the ring found, half-axes {a:.1f} x {b:.1f} um at ({(cx + origin[0]) / kx:.0f}, "
+            f"{(cy + origin[1]) / ky:.0f}) px, is not the rim of a {hole_diameter_um:g} um hole (its major "
+            f"half-axis would be {r_um:g} um +-{RIM_SIZE_TOLERANCE:.0%} from any side): something else was "
+            "seen (a tube's tip, dust?); check hole_diameter_um and the region searched"
+        )
     pts_um = pts_um + origin
     return HoleRim(
         np.column_stack([pts_um[good, 0] / kx, pts_um[good, 1] / ky]),

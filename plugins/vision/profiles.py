@@ -14,15 +14,34 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Rays", "as_float_image", "half_level_crossing", "sample_rays"]
+from microalign.engine.errors import MeasurementError
+
+__all__ = ["MIN_FRAME_PX", "Rays", "as_float_image", "half_level_crossing", "sample_rays"]
 
 F64 = NDArray[np.float64]
 
 
+MIN_FRAME_PX = 32
+"""The smallest frame side a detector works on: a 20 um hole alone is ~65 px across."""
+
+
 def as_float_image(image: NDArray[np.generic]) -> NDArray[np.float32]:
-    """The image as ``float32`` in ``[0, 1]`` of its type's full scale (8- or 16-bit)."""
+    """The image as ``float32`` in ``[0, 1]`` of its type's full scale (8- or 16-bit).
+
+    Raises :class:`MeasurementError` for what no detector can measure in: not one grey
+    channel, under :data:`MIN_FRAME_PX` on a side, or not a number type."""
     if image.ndim != 2:
-        raise ValueError(f"expected a 2-D grayscale image, got shape {image.shape}")
+        raise MeasurementError(
+            f"expected a 2-D grayscale frame, got one of shape {image.shape} (a colour camera: convert "
+            "it to grey in the camera's settings or device)"
+        )
+    if min(image.shape) < MIN_FRAME_PX:
+        h, w = image.shape
+        raise MeasurementError(
+            f"the frame is {w} x {h} px: too small to measure in (at least {MIN_FRAME_PX} px a side)"
+        )
+    if image.dtype.kind not in "uif":
+        raise MeasurementError(f"the frame's pixels are {image.dtype}, not numbers")
     if image.dtype == np.uint8:
         return image.astype(np.float32) / 255.0
     if image.dtype == np.uint16:

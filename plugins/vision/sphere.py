@@ -21,6 +21,7 @@ Two stages:
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -168,7 +169,7 @@ def _refine(
     low = values[:, band].min(axis=1)
     crossing = np.array(
         [
-            half_level_crossing(offsets, values[k], high[k], low[k]) if ok else np.nan
+            _or_nan(half_level_crossing(offsets, values[k], high[k], low[k])) if ok else np.nan
             for k, ok in enumerate(inside)
         ]
     )
@@ -177,12 +178,13 @@ def _refine(
     rel = offsets[None, :] - np.nan_to_num(crossing)[:, None]
     floor = np.where((rel >= -2.0) & (rel <= -0.6), values, np.nan)
     level = np.where((rel >= 1.5) & (rel <= 5.0), values, np.nan)
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a ray with no samples there: NaN, dropped below
         low2, high2 = np.nanmedian(floor, axis=1), np.nanmedian(level, axis=1)
     redo = np.isfinite(crossing) & np.isfinite(low2) & np.isfinite(high2)
     crossing = np.array(
         [
-            half_level_crossing(offsets, values[k], high2[k], low2[k]) if redo[k] else np.nan
+            _or_nan(half_level_crossing(offsets, values[k], high2[k], low2[k])) if redo[k] else np.nan
             for k in range(len(theta))
         ]
     )
@@ -205,6 +207,11 @@ def _refine(
         _arc_deg(angles),
         int(inside.sum()),
     )
+
+
+def _or_nan(x: float | None) -> float:
+    """A crossing, or NaN where the profile never crosses its mid level (a flat or noisy ray)."""
+    return np.nan if x is None else x
 
 
 def _arc_deg(angles: F64) -> float:

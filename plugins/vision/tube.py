@@ -152,7 +152,12 @@ def coarse_axis(img: F32, geom: TubeGeometry, radius: float) -> tuple[F64, F64]:
         valid[(uc[None, :] - cu) ** 2 + (vc[:, None] - cv) ** 2 < (r + f) ** 2] = 0.0
     if valid.sum() < 4 * rc * rc:
         raise _no_tube(geom, "almost all of it is excluded")
-    dark = np.where(valid > 0, 1.0 - small / float(np.median(small[valid > 0])), 0.0).astype(np.float32)
+    level = float(np.median(small[valid > 0]))
+    if not level > 0:
+        raise _no_tube(
+            geom, f"the frame is dark (median level {level:.3g}): no transmitted light to see it against"
+        )
+    dark = np.where(valid > 0, 1.0 - small / level, 0.0).astype(np.float32)
     sc = max(1.0, rc / 3.0)
     smooth = cv2.GaussianBlur(dark, (0, 0), sc) / np.maximum(cv2.GaussianBlur(valid, (0, 0), sc), 1e-3)
     ok = cv2.erode(valid, np.ones((2 * math.ceil(2 * sc) + 1,) * 2, np.uint8))
@@ -423,6 +428,8 @@ def _symmetry_centre(dark: F32, h: float, search: float) -> F64:
     """Per row, the offset (um) about which the profile is most nearly mirror-symmetric: the peak of
     its autoconvolution within ``search`` of the middle, refined by a parabola over 3 samples."""
     n = dark.shape[1]
+    if len(dark) == 0:  # no row to look at (OpenCV's dft gives None for an empty array)
+        return np.empty(0)
     buf = np.zeros((len(dark), cv2.getOptimalDFTSize(2 * n - 1)), np.float32)
     buf[:, :n] = dark
     spec = cv2.dft(buf, flags=cv2.DFT_ROWS)
