@@ -92,8 +92,18 @@ steps:
     with:
       name: hole_vector
       cameras:
-        L: {camera: cam_L, from_px: "${sphere_L.center_px}", to_px: "${rim_L.center_px}"}
-        R: {camera: cam_R, from_px: "${sphere_R.center_px}", to_px: "${rim_R.center_px}"}
+        L:
+          camera: cam_L
+          from_px: "${sphere_L.center_px}"
+          from_sigma_px: "${sphere_L.center_sigma_px}"   # the fit's own
+          to_px: "${rim_L.center_px}"
+          to_sigma_px: "${rim_L.center_sigma_px}"
+        R:
+          camera: cam_R
+          from_px: "${sphere_R.center_px}"
+          from_sigma_px: "${sphere_R.center_sigma_px}"   # the fit's own
+          to_px: "${rim_R.center_px}"
+          to_sigma_px: "${rim_R.center_sigma_px}"
 
 outputs:
   hole_vector: ${hole.vector}

@@ -33,6 +33,26 @@ class View(Model):
     sigma_px: float | None = Field(
         None, ge=0, description="1-sigma error per coordinate of each point, px; default the step's."
     )
+    from_sigma_px: float | None = Field(
+        None,
+        ge=0,
+        description="1-sigma error per coordinate of the start point alone, px, e.g. its fit's "
+        "${fit.center_sigma_px}; default sigma_px.",
+    )
+    to_sigma_px: float | None = Field(
+        None,
+        ge=0,
+        description="1-sigma error per coordinate of the end point alone, px, e.g. its fit's "
+        "${fit.center_sigma_px}; default sigma_px.",
+    )
+
+    def point_sigmas(self, default_px: float) -> tuple[float, float]:
+        """``(start, end)`` 1-sigma per coordinate, px: each point's own where given."""
+        base = default_px if self.sigma_px is None else self.sigma_px
+        return (
+            base if self.from_sigma_px is None else self.from_sigma_px,
+            base if self.to_sigma_px is None else self.to_sigma_px,
+        )
 
 
 class MeasureParams(Model):
@@ -81,7 +101,7 @@ def measure(ctx: StepContext, params: MeasureParams) -> MeasureOutputs:
     views = [params.cameras[n] for n in names]
     models = (camera_model(ctx, names[0]), camera_model(ctx, names[1]))
     vectors = tuple(np.subtract(v.to_px, v.from_px) for v in views)
-    sigma = tuple(params.sigma_px if v.sigma_px is None else v.sigma_px for v in views)
+    sigma = [v.point_sigmas(params.sigma_px) for v in views]
     pose = measure_pose(
         models,
         (vectors[0], vectors[1]),
