@@ -126,6 +126,13 @@ def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
     return entries, devices
 
 
+def _show(position: Any) -> str:
+    """A held position, short: ``-34.29``, ``[1.5, 0]``."""
+    if isinstance(position, list):
+        return "[" + ", ".join(f"{float(v):.4g}" for v in position) + "]"
+    return f"{float(position):.4g}"
+
+
 def _distance(a: Any, b: Any) -> float:
     if isinstance(a, list) or isinstance(b, list):
         av, bv = (list(x) if isinstance(x, list) else [x] for x in (a, b))
@@ -141,6 +148,12 @@ class FrameSetParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     path: str = Field(description="The frame set's folder (relative to the recipe's folder).")
+    max_distance: float | None = Field(
+        None,
+        gt=0,
+        description="Refuse a grab whose nearest recorded frame is farther than this from the positions "
+        "held, per device (um, or deg for a platform); default: serve it, its distance in the frame's meta.",
+    )
 
 
 @device("files.frames", params=FrameSetParams, simulated=True)
@@ -157,7 +170,11 @@ class FrameSet:
             raise DeviceError(ctx.name, "open", None, str(exc)) from None
         self.positions: dict[str, Any] = {}
         """What the files.* moving devices hold now, by their name in the set's states."""
+        self.max_distance = params.max_distance
+        self.largest_distance: dict[str, float] = {}
+        """Per camera, the largest per-device distance of a frame served so far."""
         self._served: dict[str, int] = {}
+        self._checked: set[str] = set()
 
     def open(self) -> None:
         """Nothing to acquire: the index was read when the device was made."""
@@ -192,6 +209,9 @@ class FrameSet:
         the per-device distances, um and deg), and those distances. Among equally near frames
         the next one after the last served is taken, so an exact re-execution gets the frames
         in their recorded order."""
+        if camera not in self._checked:
+            self._check_states(camera)
+            self._checked.add(camera)
         best: list[tuple[float, FrameEntry, dict[str, float]]] = []
         for entry in self.entries:
             if entry.camera != camera:
@@ -211,8 +231,42 @@ class FrameSet:
             )
         last = self._served.get(camera, -1)
         _, entry, parts = next((b for b in best if b[1].seq > last), best[0])
+        far = max(parts.items(), key=lambda kv: kv[1], default=None)
+        if far is not None and self.max_distance is not None and far[1] > self.max_distance:
+            held = self.positions[far[0]]
+            raise DeviceFault(
+                self._name,
+                f"frame of {camera!r}",
+                None,
+                f"no recorded frame near the positions held: the nearest ({entry.file.name}, frames.jsonl "
+                f"line {entry.line}) has {far[0]} at {entry.state[far[0]]}, {far[1]:.3g} away from {_show(held)} "
+                f"(max_distance {self.max_distance:g}); the set was not recorded where this recipe looks",
+            )
+        if far is not None:
+            self.largest_distance[camera] = max(self.largest_distance.get(camera, 0.0), far[1])
         self._served[camera] = entry.seq
         return entry, parts
+
+    def _check_states(self, camera: str) -> None:
+        """A device whose recorded position varies between this camera's frames picks among them:
+        if no files.* device of the recipe holds it, the frames would be served in file order,
+        whatever the recipe commands. Refuse that, naming the names on both sides."""
+        frames = [e for e in self.entries if e.camera == camera]
+        varying = sorted(
+            {k for e in frames for k in e.state if any(f.state.get(k) != e.state[k] for f in frames)}
+        )
+        unheld = [k for k in varying if k not in self.positions]
+        if not unheld:
+            return
+        held = ", ".join(sorted(self.positions)) or "none"
+        raise DeviceError(
+            self._name,
+            f"frames of {camera!r}",
+            None,
+            f"the frames of {camera!r} were recorded at varying positions of {', '.join(unheld)}, which no "
+            f"files.* device of the recipe holds (they hold: {held}); name the device that plays it, e.g. "
+            f"`{{use: files.focus_stage, with: {{name: {unheld[0]}}}}}`, so the frames are picked by position",
+        )
 
 
 class _Member(BaseModel):

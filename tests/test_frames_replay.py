@@ -8,6 +8,7 @@ it again and an unchanged recipe reproduces the old outputs exactly.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -284,3 +285,49 @@ def test_a_missing_image_and_a_missing_set_are_named(tmp_path: Path) -> None:
     assert out.json()["error"]["message"] == (
         f"device 'replay_frames': open: {tmp_path / 'captured'}: not a frame set (no frames.jsonl)"
     )
+
+
+def test_frames_recorded_under_another_stage_name_are_refused_not_served_in_file_order(
+    tmp_path: Path,
+) -> None:
+    make_set(tmp_path / "captured", [float(z) for z in range(-40, 41, 2)], focus_um=6.0)
+    index = tmp_path / "captured" / "frames.jsonl"
+    index.write_text(index.read_text().replace('"stage"', '"focus_z"'))
+    (tmp_path / "focus.yaml").write_text(FOCUS_ON_SET)
+    out = run_cli("run", str(tmp_path / "focus.yaml"), "--logs", str(tmp_path / "logs"), "--json")
+    assert out.returncode == 1
+    assert out.json()["error"]["message"] == (
+        "step 'sharp' (focus): device 'replay_frames': frames of 'microscope': the frames of 'microscope' were recorded at varying "
+        "positions of focus_z, which no files.* device of the recipe holds (they hold: stage); name the device "
+        "that plays it, e.g. `{use: files.focus_stage, with: {name: focus_z}}`, so the frames are picked by position"
+    )
+    # named as the message says, the same set is served by position
+    (tmp_path / "named.yaml").write_text(
+        FOCUS_ON_SET.replace(
+            "stage: {use: files.focus_stage}", "stage: {use: files.focus_stage, with: {name: focus_z}}"
+        )
+    )
+    out = run_cli("run", str(tmp_path / "named.yaml"), "--logs", str(tmp_path / "logs"), "--json")
+    assert out.returncode == 0, out.stderr
+    assert out.json()["outputs"]["best_um"] == pytest.approx(6.0, abs=1.0)
+
+
+def test_max_distance_refuses_a_frame_recorded_far_from_where_the_recipe_looks(tmp_path: Path) -> None:
+    # recorded only from -100 to -60 um: the recipe's search around 0 is 40-100 um from any frame
+    make_set(tmp_path / "captured", [float(z) for z in range(-100, -59, 2)], focus_um=-80.0)
+    recipe = FOCUS_ON_SET.replace("with: {path: captured}", "with: {path: captured, max_distance: 5}")
+    (tmp_path / "focus.yaml").write_text(recipe)
+    out = run_cli("run", str(tmp_path / "focus.yaml"), "--logs", str(tmp_path / "logs"), "--json")
+    assert out.returncode == 1
+    message = out.json()["error"]["message"]
+    assert re.fullmatch(
+        r"step 'sharp' \(focus\): device 'replay_frames': frame of 'microscope': no recorded frame near the "
+        r"positions held: the nearest \(f020\.png, frames\.jsonl line 21\) has stage at -60\.0, ([\d.]+) away "
+        r"from (-?[\d.]+) \(max_distance 5\); the set was not recorded where this recipe looks",
+        message,
+    ), message
+    # without the bound the frames are served, each with its distance in its meta
+    (tmp_path / "open.yaml").write_text(FOCUS_ON_SET)
+    out = run_cli("run", str(tmp_path / "open.yaml"), "--logs", str(tmp_path / "logs"), "--json")
+    kept = frames_of(Path(out.json()["run_dir"]))
+    assert max(f["meta"]["replay_max_distance"] for f in kept) >= 40
