@@ -8,7 +8,8 @@ the axis, but symmetrically across it, so every cross-section is mirror-symmetri
 Method. (1) Coarse, on a frame downsampled to ~7 px per tube radius: a wall-pair response (darkness
 rising ``R_o`` on one side of a pixel and falling ``R_o`` on the other, best of 12 directions) marks
 the band's middle and ignores ramps such as a blurred sphere edge; the largest elongated blob gives
-a first line. (2) Two passes (the first every 2 px along, searching widely): cross-sections
+a first line. (2) Two passes (the first every 2 px along, searching over more than a radius, since the coarse
+line may lie along one wall of a capillary whose lumen is as bright as the background): cross-sections
 perpendicular (in um) to the current line, one per ~1 px along it across the whole roi, sampled every
 0.5 px by bicubic interpolation over ``+-3 R_o`` and normalised by a straight background through
 their ends; the mirror-symmetry centre of each (peak of its autoconvolution, parabola-refined; blurred
@@ -21,6 +22,8 @@ plateau. ``offset_sigma_px`` and ``angle_sigma_deg`` come from the residuals (le
 correlations between neighbouring rows summed, never below the weights' own); on the simulator they
 agree with the actual scatter within about 25 %. The outer wall edges (gradient peaks) sit ~0.06 um
 outside the silhouettes, pushed out by the wall's inner edge 1.2 um away: ``width`` reads ~0.1 um wide.
+A sharp stretch whose outer width is not the tube's diameter (within :data:`WIDTH_TOLERANCE`), or
+whose walls are not centred on the line found, is refused: never a centreline on another structure.
 
 Conventions: images ``(H, W)``, rows ``v``, columns ``u``; pixel centres at integers, ``(0, 0)`` the
 top-left pixel's centre. Pixels need not be square: geometry is done in um (``x = u k_x``,
@@ -44,6 +47,8 @@ F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
 Box = tuple[int, int, int, int]
 Circle = tuple[tuple[float, float], float]
+WIDTH_TOLERANCE = 0.25
+"""How far (as a fraction) the sharp stretch's outer width may be from the tube's diameter."""
 _LAGS = 12
 """Neighbouring rows whose residual correlation enters the uncertainties."""
 
@@ -124,7 +129,10 @@ def centreline(
     radius = outer_diameter_um / 2.0
     img32 = img.astype(np.float32)
     p, t = coarse_axis(img32, geom, radius)
-    coarse = TubeStrip(img32, geom, p, t, radius, 0.5 * radius, 2)  # searches widely, every 2 px along
+    # The first pass searches over more than a radius: the coarse line may lie along one wall of a
+    # capillary (lumen as bright as the background), and a single wall is mirror-symmetric too;
+    # the autoconvolution is twice as high midway between the two walls, so the wide search finds it.
+    coarse = TubeStrip(img32, geom, p, t, radius, 1.3 * radius, 2)  # every 2 px along
     p, t = coarse.fit()
     strip = TubeStrip(img32, geom, p, t, radius, 0.2 * radius, 1)
     p, t = strip.fit()
@@ -341,7 +349,22 @@ class TubeStrip:
         left, right = _outer_edges((soft[:, 2:] - soft[:, :-2]) / (2 * self.h), self.x[1:-1])
         base = self.p + self.s[rows, None] * self.t
         walls = np.vstack([base + left[:, None] * self.nrm, base + right[:, None] * self.nrm])
+        if len(rows) == 0:
+            raise MeasurementError(
+                f"tube: no row of the sharp stretch in the roi {box} to measure its walls on"
+            )
         width_um = float(np.median(right - left))
+        off_um = float(np.median(right + left)) / 2
+        # Never silently wrong: the sharp walls must be those of this tube, about its centreline.
+        diameter = 2 * self.radius
+        if not (abs(width_um - diameter) <= WIDTH_TOLERANCE * diameter and abs(off_um) <= 0.15 * self.radius):
+            at = geom.px(point)
+            raise MeasurementError(
+                f"tube: the sharp band at ({at[0]:.0f}, {at[1]:.0f}) px is {width_um:.1f} um wide with its "
+                f"middle {off_um:+.1f} um off the centreline found, not a {diameter:g} um tube about its axis "
+                f"(width within {WIDTH_TOLERANCE:.0%}, middle within {0.15 * self.radius:.1f} um): another "
+                "structure, or tube_diameter_um is not this tube's"
+            )
         rms = math.sqrt(float((self.w * self.r**2).sum() / self.w.sum()))
         return TubeObservation(
             point_px=_pair(geom.px(point)),
