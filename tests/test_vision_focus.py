@@ -17,6 +17,7 @@ import pytest
 
 from microalign.engine.errors import MeasurementError
 from microalign.plugins.vision.focus import (
+    MODELS,
     FocusMeasure,
     FocusSample,
     focus_measure,
@@ -188,7 +189,7 @@ def test_the_search_finds_the_peak_to_a_tenth_of_a_depth_of_field_in_12_frames(c
         errors.append(abs(result.best_um - z0))
         frames.append(len(calls))
         assert result.converged, result.message
-        assert result.peak_fit == "edge-model"
+        assert result.peak_fit in MODELS
         assert [s.position_um for s in result.samples] == calls
     print(
         f"{curve.id}: max error {max(errors):.3f} um, median {np.median(errors):.3f}, frames {min(frames)}-{max(frames)}"

@@ -12,6 +12,13 @@ The search's model of a focus curve (a sharp edge): the defocus blur is
 with ``B`` a noise floor: a peak of full width ``2 sqrt(3) w`` with long ``1/|z - z0|`` tails.
 ``1 / (T - B)^2`` is a parabola in ``z``; the search fits the whole model instead of trusting
 the best frame.
+
+Optics of another point-spread family (a defocus disc, a Gaussian core with a halo, a flat top
+across the depth of field) give curves of other shapes, on which the edge model places the peak
+off by up to a few depths of field with a small stated sigma. The peak is then fitted by an even
+model of its upper part, ``c0 + c2 u^2 + c4 u^4`` with ``u = z - z0``, which holds for any blur
+that grows with ``|z - z0|``; it replaces the edge model where it fits the top samples closer
+(:data:`EVEN_PREFERRED`).
 """
 
 from __future__ import annotations
@@ -33,6 +40,11 @@ F64 = NDArray[np.float64]
 Pixels = NDArray[np.integer[Any] | np.floating[Any]]
 FocusMeasure = Literal["tenengrad", "normalized_variance", "laplacian_variance", "brenner"]
 _BRENNER_X = np.array([[-1.0, 0.0, 1.0]], dtype=np.float32)
+MODELS = ("edge-model", "even-model")
+"""The peak fits whose 1-sigma a search trusts (``peak_fit``); the others are fallbacks."""
+EVEN_PREFERRED = 0.8
+"""The even model replaces the edge model only when it fits the peak's top this much closer
+(both have four parameters): where the edge model holds, its tails carry more information."""
 FLAT_RISE = 0.15
 """A curve whose best frame is less than 15 % above its worst has no peak worth trusting."""
 
@@ -144,7 +156,7 @@ class FocusSample:
 class FocusSearch:
     best_um: float  # the estimated peak position
     samples: tuple[FocusSample, ...]  # every frame taken, in order
-    peak_fit: str  # how best_um was obtained: "edge-model", "parabola" or "best-sample"
+    peak_fit: str  # how best_um was obtained: "edge-model", "even-model", "parabola" or "best-sample"
     converged: bool  # False if the peak is at the range's edge or the fit was rejected
     message: str  # why not converged ("" when converged)
     sigma_um: float = math.inf  # 1-sigma of best_um from the edge-model fit (inf otherwise)
@@ -227,6 +239,54 @@ def _fit_edge_model(z: F64, t: F64, lo: float, hi: float, w_max: float) -> _Mode
     return _ModelFit(float(p[0]), math.exp(float(p[1])), float(p[2]), float(p[3]), sigma, rms, len(z))
 
 
+def _fit_even_model(z: F64, t: F64, lo: float, hi: float) -> _ModelFit | None:
+    """Least-squares ``T = c0 + c2 u^2 + c4 u^4``, ``u = z - z0``, with ``z0`` in ``[lo, hi]``,
+    on the samples of the peak's upper part (at least 40 % of the way from the lowest to the
+    highest): a peak of any symmetric shape, flat-topped or pointed, where the blur grows with
+    ``|z - z0|`` whatever the point-spread family. Linear in ``c`` for a given ``z0``: a grid over
+    ``z0``, refined by golden-section search, then the 1-sigma of ``z0`` from the Jacobian.
+    ``None`` with fewer than 6 samples there or no peak (``c2, c4`` not falling away)."""
+    upper = t >= t.min() + 0.4 * (t.max() - t.min())
+    z, t = z[upper], t[upper]
+    if len(z) < 6 or not hi > lo:
+        return None
+    scale = max(float(np.ptp(z)), 1e-9)
+
+    def solve(z0: float) -> tuple[float, F64, F64]:
+        u = (z - z0) / scale
+        design = np.column_stack([np.ones_like(u), u * u, u**4]) / t[:, None]
+        c, *_ = np.linalg.lstsq(design, np.ones_like(u), rcond=None)
+        res = design @ c - 1.0  # relative residuals, as for the edge model
+        return float(res @ res), c, res
+
+    grid = np.linspace(lo, hi, 121)
+    costs = [solve(float(g))[0] for g in grid]
+    k = int(np.argmin(costs))
+    a, b = float(grid[max(k - 1, 0)]), float(grid[min(k + 1, len(grid) - 1)])
+    golden = (math.sqrt(5) - 1) / 2
+    for _ in range(40):
+        x1, x2 = b - golden * (b - a), a + golden * (b - a)
+        if solve(x1)[0] <= solve(x2)[0]:
+            b = x2
+        else:
+            a = x1
+    z0 = (a + b) / 2
+    cost, c, _ = solve(z0)
+    u_span = (z - z0) / scale
+    top = float(c[0])
+    if not (top > 0 and (c[1] < 0 or c[2] < 0) and np.all(c[1] * u_span**2 + c[2] * u_span**4 <= 0.02 * top)):
+        return None  # not a peak at z0: a valley, a ramp or a flat line
+    # d(residual)/d(z0) by central differences, for the 1-sigma of z0 (the c's refit each time)
+    h = 1e-4 * scale
+    jac = (solve(z0 + h)[2] - solve(z0 - h)[2]) / (2 * h)
+    dof = len(z) - 4
+    s2 = cost / dof if dof > 0 else math.inf
+    # with the c's profiled out, var(z0) = s2 / |J|^2 (J taken along the profile)
+    sigma = math.sqrt(s2 / float(jac @ jac)) if float(jac @ jac) > 0 and math.isfinite(s2) else math.inf
+    half = float(np.ptp(z)) / 4  # a width for the search's next steps: a quarter of the upper part
+    return _ModelFit(float(z0), max(half, 1e-6), float(c[0]), 0.0, sigma, math.sqrt(cost / len(z)), len(z))
+
+
 def _parabola_log(z: F64, t: F64, i: int) -> float | None:
     """Vertex of the parabola through ``log T`` at the best sample and its two neighbours."""
     if i == 0 or i == len(z) - 1 or np.any(t[i - 1 : i + 2] <= 0):
@@ -271,7 +331,23 @@ def _peak(samples: Sequence[FocusSample], final: bool = False) -> tuple[float, s
         near = np.abs(zs - fit.z0) < 8 * fit.w
         if 6 <= np.count_nonzero(near) < len(zs):
             fit = _fit_edge_model(zs[near], ts[near], zlo, zhi, w_max=float(zs[-1] - zs[0]))
-    if fit is not None and zlo < fit.z0 < zhi:
+    # A point-spread family of another shape (a core with a halo, a flat top across the depth
+    # of field) does not follow the edge model: a symmetric even model of the peak's upper part
+    # then fits better. Whichever fits the samples more closely places the peak.
+    edge_ok = fit is not None and zlo < fit.z0 < zhi
+    # a flat top puts the best sample anywhere on it: the even model may place the peak up to
+    # two frames from it (and no farther: the top has a frame on each side by then)
+    elo, ehi = float(z[max(i - 2, 0)]), float(z[min(i + 2, len(z) - 1)])
+    even = _fit_even_model(z, t, elo, ehi)
+    if even is not None and elo < even.z0 < ehi:
+        upper = t >= t.min() + 0.4 * (t.max() - t.min())  # the samples the even model fitted
+        edge_rms = math.inf
+        if fit is not None:
+            f = 1.0 / np.sqrt(1.0 + ((z[upper] - fit.z0) / fit.w) ** 2)
+            edge_rms = math.sqrt(float(np.mean(((fit.a * f + fit.b) / t[upper] - 1.0) ** 2)))
+        if not edge_ok or even.rms < EVEN_PREFERRED * edge_rms:
+            return even.z0, "even-model", even
+    if fit is not None and edge_ok:
         return fit.z0, "edge-model", fit
     vertex = _parabola_log(z, t, i)
     if vertex is not None:
@@ -282,7 +358,8 @@ def _peak(samples: Sequence[FocusSample], final: bool = False) -> tuple[float, s
 def peak_from_samples(samples: Sequence[FocusSample]) -> tuple[float, str]:
     """The focus peak of a set of samples (any order) and how it was found: ``"edge-model"``
     (the module docstring's model fitted to the best sample's peak, ``z0`` strictly between its
-    neighbours), ``"parabola"`` (on ``log T`` through the best sample and its neighbours) or
+    neighbours), ``"even-model"`` (the even model of the peak's top, for curves of other
+    shapes), ``"parabola"`` (on ``log T`` through the best sample and its neighbours) or
     ``"best-sample"`` (too few samples, or the best one at the end of the scan)."""
     best, how, _ = _peak(samples)
     return best, how
@@ -365,7 +442,7 @@ def search_focus(
         z_next = float(cands[clear[0]] if clear.size else cands[int(np.argmax(gaps))])
         take(z_next)
     best, how, fit = _peak(samples)
-    if how != "edge-model":
+    if how not in MODELS:
         best, how, fit = _peak(samples, final=True)
     return _result(samples, best, how, fit, lo, hi, tolerance_um)
 
@@ -388,7 +465,7 @@ def _result(
         min(s.position_um for s in samples),
     ):
         message = f"the sharpest frame is at the end of the range ({best:.2f} um): widen or move the range"
-    elif how != "edge-model":
+    elif how not in MODELS:
         end = min(best - lo, hi - best)
         message = (
             f"the edge model was rejected, {how} estimate {end:.2f} um from the end of the range "
