@@ -10,12 +10,15 @@ the user as "internal error".
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from support import run_cli
 
 from microalign.engine.errors import MeasurementError
 from microalign.plugins.vision.hole import find_hole_rim, locate_hole
@@ -227,3 +230,43 @@ def test_a_ring_of_another_size_is_refused_not_taken_for_the_rim(a_um: float, b_
     with pytest.raises(MeasurementError, match=r"^hole: ") as info:
         find_hole_rim([img, img], scale_um_per_px=SCALE, rough_center_px=(322, 238))
     assert "10 um" in str(info.value)
+
+
+FAILING = """\
+name: fail_select
+devices:
+  bench: {use: sim.bench, with: {seed: 1}}
+  cam_L: {use: sim.camera, with: {camera: L}}
+steps:
+  - id: edge
+    use: select
+    with:
+      camera: cam_L
+      detector: sphere_edge
+      scale_um_per_px: [0.31, 0.313]
+      region: {box_px: [0, 0, 60, 60], inside: {center_px: [30, 30], radius_px: 20}}
+"""
+
+
+def test_a_failed_detection_leaves_what_it_searched_and_why_in_the_record(tmp_path: Path) -> None:
+    recipe = tmp_path / "fail.yaml"
+    recipe.write_text(FAILING)
+    out = run_cli("run", str(recipe), "--no-rrd", "--no-frames", "--logs", str(tmp_path / "logs"), "--json")
+    assert out.returncode == 1
+    result = out.json()
+    assert result["error"]["message"].startswith("step 'edge' (select): no sphere silhouette found: ")
+    why = result["error"]["message"].removeprefix("step 'edge' (select): ")
+    events = [
+        json.loads(line) for line in (Path(result["run_dir"]) / "events.jsonl").read_text().splitlines()
+    ]
+    values = {
+        (e["kind"], e["value"].get("label") if isinstance(e["value"], dict) else None): e
+        for e in events
+        if e["event"] == "value"
+    }
+    box = values[("Line2D", "sphere_edge_searched_box")]["value"]
+    assert box["points_uv"] == [[0.0, 0.0], [60.0, 0.0], [60.0, 60.0], [0.0, 60.0], [0.0, 0.0]]
+    inside = values[("Circle2D", "sphere_edge_searched_inside")]["value"]
+    assert (inside["center_uv"], inside["radius_px"]) == ([30.0, 30.0], 20.0)
+    texts = [e["value"] for e in events if e["event"] == "value" and e["kind"] == "Text"]
+    assert any(f"edge: sphere_edge on cam_L found nothing: {why}" in str(t) for t in texts)

@@ -110,17 +110,41 @@ def select(ctx: StepContext, params: SelectParams) -> SelectOutputs:
         return SelectOutputs(points_px=pts, count=len(pts), label=label, frames=0)
     camera = ctx.device(params.camera, Camera)
     scale = scales(ctx, params.calibration, params.scale_um_per_px)
-    if params.detector == "sphere_edge":
-        return _sphere(ctx, params, camera, scale, label)
-    stage = ctx.device(params.stage or "", FocusStage)
-    centre = stage.position_um() if params.center_um is None else params.center_um
-    stack = _Stack(ctx, params, camera, stage)
-    stack.take([centre + off for off in params.stack_um or DEFAULT_STACKS[params.detector]])
-    if params.detector == "hole_position":
-        return _hole_position(ctx, params, stack.frames[0], scale, label)
-    if params.detector == "hole":
-        return _hole(ctx, params, stack, scale, label)
-    return _tube(ctx, params, stack, scale, label)
+    try:
+        if params.detector == "sphere_edge":
+            return _sphere(ctx, params, camera, scale, label)
+        stage = ctx.device(params.stage or "", FocusStage)
+        centre = stage.position_um() if params.center_um is None else params.center_um
+        stack = _Stack(ctx, params, camera, stage)
+        stack.take([centre + off for off in params.stack_um or DEFAULT_STACKS[params.detector]])
+        if params.detector == "hole_position":
+            return _hole_position(ctx, params, stack.frames[0], scale, label)
+        if params.detector == "hole":
+            return _hole(ctx, params, stack, scale, label)
+        return _tube(ctx, params, stack, scale, label)
+    except MeasurementError as exc:
+        _log_failure(ctx, params, label, exc)
+        raise
+
+
+def _log_failure(ctx: StepContext, params: SelectParams, label: str, exc: MeasurementError) -> None:
+    """What a replay shows of a failed detection: over the frames the step logged, the region
+    the detector searched (its box, the circle it kept to, the one it kept out of) and why."""
+    region = params.region
+    if region is not None:
+        if region.box_px is not None:
+            u0, v0, u1, v1 = region.box_px
+            corners = [(u0, v0), (u1, v0), (u1, v1), (u0, v1), (u0, v0)]
+            ctx.log.line(params.camera, f"{label}_searched_box", np.array(corners, dtype=float))
+        if region.inside is not None:
+            ctx.log.circle(
+                params.camera, f"{label}_searched_inside", region.inside.center_px, region.inside.radius_px
+            )
+        if region.outside is not None:
+            ctx.log.circle(
+                params.camera, f"{label}_kept_out", region.outside.center_px, region.outside.radius_px
+            )
+    ctx.log.text(f"{ctx.step.id}: {params.detector} on {params.camera} found nothing: {exc}", "warning")
 
 
 def _grab(ctx: StepContext, params: SelectParams, camera: Camera, meta: dict[str, Any] | None = None) -> Any:
