@@ -231,7 +231,7 @@ class SimCamera(_SimDevice):
         meta = {
             "camera": self._cam,
             "sequence": seq,
-            "bit_depth": int(image.dtype.itemsize * 8),
+            "bit_depth": self._world.bit_depth(self._cam),
             "simulated": True,
         }
         self._fault.succeeded()

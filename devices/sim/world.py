@@ -203,6 +203,10 @@ class World:
         rng = np.random.Generator(np.random.SFC64(seq))
         return render(self.scene(), self.views[camera], self._sensors[camera], self._focus[camera], rng)
 
+    def bit_depth(self, camera: str) -> int:
+        """The camera's sensor bit depth (a 12-bit sensor's frames are uint16 up to 4095)."""
+        return self._sensors[camera].bit_depth
+
     def frame_count(self, camera: str) -> int:
         """How many frames ``camera`` has grabbed (the next frame's sequence number)."""
         return self._frames[camera]

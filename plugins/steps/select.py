@@ -150,7 +150,21 @@ def _log_failure(ctx: StepContext, params: SelectParams, label: str, exc: Measur
 def _grab(ctx: StepContext, params: SelectParams, camera: Camera, meta: dict[str, Any] | None = None) -> Any:
     frame = camera.grab()
     ctx.log.image(params.camera, frame.image, {**frame.meta, **(meta or {})})
-    return frame.image
+    return full_scale(frame.image, frame.meta.get("bit_depth"))
+
+
+def full_scale(image: Any, bit_depth: Any) -> Any:
+    """The frame in ``[0, 1]`` of the camera's own full scale: a 12-bit camera delivers
+    ``uint16`` frames whose white is 4095, not 65535 (the detectors' contrast thresholds are
+    fractions of full scale). Without a ``bit_depth`` the frame's type decides."""
+    if (
+        isinstance(bit_depth, int)
+        and not isinstance(bit_depth, bool)
+        and 8 < bit_depth < 16
+        and getattr(image, "dtype", None) == np.uint16
+    ):
+        return image.astype(np.float32) / float(2**bit_depth - 1)
+    return image
 
 
 class _Stack:
