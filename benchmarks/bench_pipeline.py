@@ -87,12 +87,15 @@ def _run(recipe: Path, sets: list[str], logs: Path, plugins: Any) -> Any:
     ).run()
 
 
-def run_scene(scene: Scene, logs: Path, plugins: Any = None) -> dict[str, Any]:
-    """Run the alignment recipe on one scene (recording off); the figures judged on truth."""
+def run_scene(
+    scene: Scene, logs: Path, plugins: Any = None, extra_sets: tuple[str, ...] = ()
+) -> dict[str, Any]:
+    """Run the alignment recipe on one scene (recording off); the figures judged on truth.
+    ``extra_sets`` are further ``--set`` overrides (an image family's)."""
     from microalign.engine.plugins import load_plugins
 
     t0 = time.perf_counter()
-    result = _run(RECIPE, scene.sets(), logs, plugins or load_plugins())
+    result = _run(RECIPE, [*scene.sets(), *extra_sets], logs, plugins or load_plugins())
     elapsed = time.perf_counter() - t0
     summary = result.summary
     out: dict[str, Any] = {"scene": scene, "status": result.status, "seconds": elapsed}
@@ -149,6 +152,70 @@ def bench_pipeline(n: int = 20) -> dict[str, Any]:
             "align_run_s_median": round(float(np.median([r["seconds"] for r in ok])), 3),
         }
     )
+    return figures
+
+
+# Image families: the bench drawn otherwise than the simulator's default, each by overrides of
+# the shipped recipe's sim.bench (the recipe itself unchanged). A family that needs a bench
+# parameter this simulator does not have is skipped with a note, not counted as failed.
+FAMILIES: dict[str, tuple[str, ...]] = {
+    "capillary": (
+        # a glass capillary: the lumen as bright as the background between two dark walls
+        "devices.bench.with.tube.lumen_transmission=1.0",
+        "devices.bench.with.tube.wall_transmission=0.4",
+    ),
+    "deep_cluttered_sensor": (
+        "devices.bench.with.sensor={bit_depth: 12, vignetting: 0.25, dust_specks: 40, gradient: [0.15, -0.12]}",
+    ),
+    "large_sensor": (
+        "devices.bench.with.cameras={L: {image_size_px: [2048, 1536]}, R: {image_size_px: [2048, 1536]}}",
+    ),
+    "disc_psf": ("devices.bench.with.optics.psf=disc",),
+    "halo_psf_flat_top": (
+        "devices.bench.with.optics.psf=halo",
+        "devices.bench.with.optics.dof_plateau_um=4",
+    ),
+}
+
+
+def bench_families(n: int = 20) -> dict[str, Any]:
+    """Per image family, ``n`` scenes of the same kind as :func:`bench_pipeline`'s (another
+    master seed): pose error mean and max, the worst true residual, failed scenes."""
+    from microalign.engine.diagnostics import RecipeError
+    from microalign.engine.load import load_recipe
+    from microalign.engine.plugins import load_plugins
+
+    plugins = load_plugins()
+    logs = Path(tempfile.mkdtemp(prefix="microalign-bench-families-"))
+    figures: dict[str, Any] = {}
+    for name, sets in FAMILIES.items():
+        try:  # the overrides are checked as any recipe's are, before a scene runs
+            load_recipe(RECIPE, plugins.registry, [*scenes(1)[0].sets(), *sets])
+        except RecipeError as exc:  # this simulator has no such parameter
+            print(f"  family {name}: skipped ({exc.problems[0].message})", file=sys.stderr, flush=True)
+            continue
+        results = [run_scene(scene, logs, plugins, sets) for scene in scenes(n, master_seed=2027)]
+        ok = [r for r in results if r["status"] == "succeeded"]
+        for r in results:
+            if r["status"] != "succeeded":
+                print(
+                    f"  family {name} seed {r['scene'].seed}: {r.get('error')}", file=sys.stderr, flush=True
+                )
+        pose = [r["hole_error_deg"] for r in ok] + [r["tube_error_deg"] for r in ok]
+        figures[f"family_{name}_failed_scenes"] = n - len(ok)
+        if ok:
+            figures[f"family_{name}_pose_error_mean_deg"] = round(float(np.mean(pose)), 5)
+            figures[f"family_{name}_pose_error_max_deg"] = round(float(np.max(pose)), 5)
+            figures[f"family_{name}_residual_true_max_deg"] = round(
+                max(r["residual_true_deg"] for r in ok), 5
+            )
+            figures[f"family_{name}_iterations_max"] = max(r["iterations"] for r in ok)
+        print(
+            f"  family {name}: {len(ok)}/{n} measured"
+            + (f", pose error mean {np.mean(pose):.4f} max {np.max(pose):.4f} deg" if ok else ""),
+            file=sys.stderr,
+            flush=True,
+        )
     return figures
 
 

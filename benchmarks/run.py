@@ -105,12 +105,13 @@ def render() -> dict[str, float]:
 
 
 def pipeline() -> dict[str, object]:
-    from bench_pipeline import bench_autofocus, bench_dryrun, bench_pipeline, bench_selfcal
+    from bench_pipeline import bench_autofocus, bench_dryrun, bench_families, bench_pipeline, bench_selfcal
 
     figures: dict[str, object] = {}
     figures.update(bench_autofocus())
     figures.update(bench_dryrun())
     figures.update(bench_pipeline())
+    figures.update(bench_families())
     figures.update(bench_selfcal())
     return figures
 
@@ -163,6 +164,23 @@ TARGETS = {
 }
 
 
+def _family_target(key: str) -> tuple[str, float] | None:
+    """Each image family is held to the same targets: pose error mean 0.02 and max 0.05 deg,
+    the true residual 0.05 deg within 3 iterations, no scene failed."""
+    if not key.startswith("family_"):
+        return None
+    for suffix, target in (
+        ("_pose_error_mean_deg", 0.02),
+        ("_pose_error_max_deg", 0.05),
+        ("_residual_true_max_deg", 0.05),
+        ("_iterations_max", 3),
+        ("_failed_scenes", 0),
+    ):
+        if key.endswith(suffix):
+            return ("<=", target)
+    return None
+
+
 def main() -> int:
     figures: dict[str, object] = {}
     for part in (engine_overhead, cli_help, render, pipeline, serial, control, soak):
@@ -188,7 +206,7 @@ def main() -> int:
     for key, value in figures.items():
         if key in ("machine", "when"):
             continue
-        target = TARGETS.get(key)
+        target = TARGETS.get(key) or _family_target(key)
         verdict = ""
         if target is not None:
             ok = value <= target[1]  # type: ignore[operator]

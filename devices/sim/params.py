@@ -199,6 +199,40 @@ class OpticsParams(_Model):
         gt=0,
         description="Slight perspective: magnification D/(D + depth) per object; None: orthographic.",
     )
+    psf: Literal["gaussian", "disc", "halo"] = Field(
+        "gaussian",
+        description="Point-spread family of the defocus blur: 'gaussian' (sigma^2 = sigma0^2 + (beta dz)^2), "
+        "'disc' (a uniform defocus disc of radius tan(asin NA) |dz|, the in-focus blur in quadrature), "
+        "'halo' (the Gaussian core plus a wide Gaussian halo).",
+    )
+    halo_fraction: float = Field(
+        0.35, ge=0, le=1, description="psf 'halo': the fraction of the light in the halo."
+    )
+    halo_scale: float = Field(
+        3.0,
+        ge=1,
+        description="psf 'halo': the halo's sigma is halo_scale times the core's plus halo_offset_um.",
+    )
+    halo_offset_um: float = Field(
+        2.0, ge=0, description="psf 'halo': added to the halo's sigma (its size in focus, over the core's)."
+    )
+    dof_plateau_um: float = Field(
+        0.0,
+        ge=0,
+        description="Depth across which defocus does not count (a flat-topped focus curve): "
+        "the blur grows with max(|dz| - dof_plateau_um/2, 0).",
+    )
+
+    @model_validator(mode="after")
+    def _halo_only(self) -> OpticsParams:
+        given = sorted(f for f in self.model_fields_set if f.startswith("halo_"))
+        if given and self.psf != "halo":
+            verb = "is" if len(given) == 1 else "are"
+            raise ValueError(
+                f"{', '.join(given)} {verb} used only with psf: halo (psf is {self.psf!r}): "
+                "set psf: halo or leave them out"
+            )
+        return self
 
 
 class SensorParams(_Model):

@@ -5,8 +5,10 @@ conventions are those of :mod:`microalign.devices.sim.scene`. Transmitted light:
 layers (sphere, hole, tube) multiply a bright background. Each layer is a piecewise-constant
 profile of a signed distance (um, image plane) blurred analytically: a step at ``s0`` becomes
 ``Phi((s0 - s)/sigma)`` with ``sigma^2 = sigma0^2 + (beta dz)^2 + pixel^2`` and ``dz`` the depth
-of the surface point minus the focus position; where ``sigma`` spans several pixels a layer is
-evaluated on a grid of stride <= sigma/3 and upsampled bilinearly. Noise: shot (Gaussian,
+of the surface point minus the focus position (``Phi`` is the default family's edge response:
+``optics.psf`` may choose another, once per frame, see :meth:`Optics.edge_response`); where
+``sigma`` spans several pixels a layer is evaluated on a grid of stride <= sigma/3 and upsampled
+bilinearly, out to 5 times the blur size of the family's widest part. Noise: shot (Gaussian,
 variance = signal in electrons) plus read noise, drawn only from ``rng``; everything else is
 deterministic, and arrays derived from the fixed geometry are cached.
 
@@ -31,6 +33,7 @@ from numpy.typing import NDArray
 from microalign.devices.sim.scene import (
     F32,
     FA,
+    EdgeResponse,
     Scene,
     Sensor,
     View,
@@ -39,7 +42,6 @@ from microalign.devices.sim.scene import (
     ellipse_nearest,
     eval_box,
     line,
-    phi,
     project,
     scratch,
     stride,
@@ -57,9 +59,10 @@ def render(
     ``focus_um`` is the depth (``a.(p - p_c)``, um) of the focal plane. Only the noise uses
     ``rng`` (``2 width height`` random bytes when noise is on)."""
     img = scratch("frame", (view.size[1], view.size[0]), np.float32)
-    _sphere(img, scene, view, sensor, focus_um)
-    _hole(img, scene, view, focus_um)
-    _tube(img, scene, view, focus_um)
+    edge = scene.optics.edge_response()
+    _sphere(img, scene, view, sensor, focus_um, edge)
+    _hole(img, scene, view, focus_um, edge)
+    _tube(img, scene, view, focus_um, edge)
     return _expose(img, sensor, rng)
 
 
@@ -89,12 +92,12 @@ def _background(view: View, sensor: Sensor) -> F32:
 
 
 def _profile(
-    steps: tuple[tuple[float, float], ...], s: NDArray[np.floating], sigma: float
+    steps: tuple[tuple[float, float], ...], s: NDArray[np.floating], sigma: float, edge: EdgeResponse
 ) -> NDArray[np.floating]:
     """Transmission of a step profile at signed distances ``s`` (um) blurred by ``sigma``."""
     t = np.ones_like(s)
     for s0, delta in steps:
-        t += delta * phi((s0 - s) / sigma)
+        t += delta * edge(s0 - s, sigma)
     return t
 
 
@@ -104,9 +107,11 @@ def _sphere_base(
     sensor: Sensor,
     geom: tuple[float, float, float, float, float],
     steps: tuple[tuple[float, float], ...],
+    reach: float,
 ) -> tuple[F32, NDArray[np.intp], F32, F32]:
     """For a sphere image ``geom = (u, v, kx, ky, R)``: the frame with the unblurred profile,
-    and the pixels near the silhouette sorted by signed distance (flat index, s um, background)."""
+    and the pixels within ``reach`` (um) of the profile's steps sorted by signed distance (flat
+    index, s um, background)."""
     cu, cv, kx, ky, radius = geom
     w, h = view.size
     du = ((np.arange(w) - cu) * kx)[None, :]
@@ -117,7 +122,6 @@ def _sphere_base(
     for s0, delta in steps:
         t_far += np.float32(delta) * (s < s0)
     template = (bg * t_far).reshape(h, w)
-    reach = 32.0 * max(kx, ky)  # 5 sigma at the largest sigma drawn at full resolution
     near = np.flatnonzero((s > steps[-1][0] - reach) & (s < steps[0][0] + reach))
     order = near[np.argsort(s[near], kind="stable")]
     out = (template, order, s[order], bg[order])
@@ -126,18 +130,20 @@ def _sphere_base(
     return out
 
 
-def _sphere(img: F32, scene: Scene, view: View, sensor: Sensor, focus_um: float) -> None:
+def _sphere(img: F32, scene: Scene, view: View, sensor: Sensor, focus_um: float, edge: EdgeResponse) -> None:
     """Fill ``img`` (DN) with the background times the sphere's silhouette layer."""
     sph, opt = scene.sphere, scene.optics
     cu, cv, z = project(view, opt, sph.centre_um)
     m = opt.magnification(z)
     kx, ky = view.scale[0] / m, view.scale[1] / m
     sigma = float(opt.sigma_um(z - focus_um, (kx * kx + ky * ky) / 24))
-    lo, hi = sph.steps[-1][0] - 5 * sigma, sph.steps[0][0] + 5 * sigma
+    spread = 5 * float(opt.extent_um(sigma))
+    lo, hi = sph.steps[-1][0] - spread, sph.steps[0][0] + spread
     grid = np.linspace(lo, hi, max(16, math.ceil((hi - lo) / (sigma / 20))))
-    table = _profile(sph.steps, grid, sigma)
+    table = _profile(sph.steps, grid, sigma, edge)
+    reach = 5 * float(opt.extent_um(6.4 * max(kx, ky)))  # 5 sigma at the largest sigma at stride 1
     template, order, s_sorted, bg_sorted = _sphere_base(
-        view, sensor, (cu, cv, kx, ky, sph.radius_um), sph.steps
+        view, sensor, (cu, cv, kx, ky, sph.radius_um), sph.steps, reach
     )
     np.copyto(img, template)
     st = stride(2 * sigma / (kx + ky))
@@ -221,7 +227,7 @@ def _hole_fields(g: _HoleImage, uu: FA, vv: FA) -> tuple[FA, FA, FA, FA]:
 
 
 def _hole_transmission(
-    scene: Scene, g: _HoleImage, fields: tuple[F32, F32, F32, F32], focus_um: float
+    scene: Scene, g: _HoleImage, fields: tuple[F32, F32, F32, F32], focus_um: float, edge: EdgeResponse
 ) -> F32:
     hole, opt = scene.hole, scene.optics
     d_rim, z_rim, d_bot, z_bot = fields
@@ -229,9 +235,9 @@ def _hole_transmission(
     s_rim = opt.sigma_um(z_rim - focus_um, pix).astype(np.float32)
     s_bot = opt.sigma_um(z_bot - focus_um, pix).astype(np.float32)
     half = hole.rim_width_um / 2
-    in_rim, in_bot = phi(-d_rim / s_rim), phi(-d_bot / s_bot)
-    t = 1.0 - hole.rim_contrast * line(d_rim, half, s_rim)
-    t *= 1.0 - hole.bottom_contrast * line(d_bot, half, s_bot)
+    in_rim, in_bot = edge(-d_rim, s_rim), edge(-d_bot, s_bot)
+    t = 1.0 - hole.rim_contrast * line(d_rim, half, s_rim, edge)
+    t *= 1.0 - hole.bottom_contrast * line(d_bot, half, s_bot, edge)
     t *= 1.0 - hole.wall_contrast * (in_rim + in_bot - 2.0 * in_rim * in_bot)  # crosses the bore wall once
     t *= 1.0 + hole.interior_gain * in_rim * in_bot
     return t.astype(np.float32)
@@ -254,7 +260,7 @@ def _hole_cached(
     return box, fields  # type: ignore[return-value]
 
 
-def _hole(img: F32, scene: Scene, view: View, focus_um: float) -> None:
+def _hole(img: F32, scene: Scene, view: View, focus_um: float, edge: EdgeResponse) -> None:
     """Multiply the hole's layer into ``img`` (in place)."""
     hole, opt = scene.hole, scene.optics
     g = _hole_image(scene, view)
@@ -264,11 +270,12 @@ def _hole(img: F32, scene: Scene, view: View, focus_um: float) -> None:
     s_min = float(opt.sigma_um(max(0.0, abs(g.z - focus_um) - spread), 2 * k * k / 24))
     s_max = float(opt.sigma_um(abs(g.z - focus_um) + spread, 2 * k * k / 24))
     st = stride(s_min / k)
-    reach = extent + 5 * s_max
+    reach = extent + 5 * float(opt.extent_um(s_max))
     if st == 1:  # the widest blur at stride 1: the nearest rim point ~6 px sigma from focus
         dz6 = math.sqrt(max(0.0, (6 * k) ** 2 - opt.sigma0_um**2 - k * k / 12)) / opt.beta
+        dz6 += opt.dof_plateau_um / 2
         widest = float(opt.sigma_um(2 * spread + dz6, 2 * k * k / 24))
-        cached = _hole_cached(g, view.size, extent + 5 * widest)
+        cached = _hole_cached(g, view.size, extent + 5 * float(opt.extent_um(widest)))
         if cached is None:
             return
         (cu0, cv0, cw, ch), fields = cached
@@ -280,7 +287,7 @@ def _hole(img: F32, scene: Scene, view: View, focus_um: float) -> None:
         u0, v0 = max(box[0], cu0), max(box[1], cv0)
         u1, v1 = min(box[0] + box[2], cu0 + cw), min(box[1] + box[3], cv0 + ch)
         sub = tuple(f[v0 - cv0 : v1 - cv0, u0 - cu0 : u1 - cu0] for f in fields)
-        img[v0:v1, u0:u1] *= _hole_transmission(scene, g, sub, focus_um)  # type: ignore[arg-type]
+        img[v0:v1, u0:u1] *= _hole_transmission(scene, g, sub, focus_um, edge)  # type: ignore[arg-type]
         return
     box = clip_box(
         view.size, g.cu - reach / g.kx, g.cu + reach / g.kx, g.cv - reach / g.ky, g.cv + reach / g.ky
@@ -290,12 +297,12 @@ def _hole(img: F32, scene: Scene, view: View, focus_um: float) -> None:
     u0, v0, w, h = box
 
     def layer(uu: F32, vv: F32) -> F32:
-        return _hole_transmission(scene, g, _hole_fields(g, uu, vv), focus_um)
+        return _hole_transmission(scene, g, _hole_fields(g, uu, vv), focus_um, edge)
 
     img[v0 : v0 + h, u0 : u0 + w] *= eval_box(layer, u0, v0, w, h, st)
 
 
-def _tube(img: F32, scene: Scene, view: View, focus_um: float) -> None:
+def _tube(img: F32, scene: Scene, view: View, focus_um: float, edge: EdgeResponse) -> None:
     """Multiply the tube's layer into ``img`` (in place). The blur varies along the tube, so
     the tube is drawn in stretches of equal grid stride, blended by weights that sum to 1."""
     tb, opt = scene.tube, scene.optics
@@ -315,14 +322,17 @@ def _tube(img: F32, scene: Scene, view: View, focus_um: float) -> None:
     def sig(s: NDArray[np.floating] | float) -> NDArray[np.floating]:
         return opt.sigma_um(zt + at * np.asarray(s) - focus_um, pix)
 
-    s0, s1 = -5 * float(sig(0.0)) / gl, tb.length_um + 5 * float(sig(tb.length_um)) / gl
+    def wide(s: NDArray[np.floating] | float) -> float:  # the widest blur size over s
+        return float(np.max(opt.extent_um(sig(s))))
+
+    s0, s1 = -5 * wide(0.0) / gl, tb.length_um + 5 * wide(tb.length_um) / gl
     margin = tb.outer_radius_um / k
     for _ in range(2):  # widen the image by the blur reached at the ends of the visible part
         a, b = clip_segment((ut, vt), step_px, (-margin, -margin), (w_img - 1 + margin, h_img - 1 + margin))
         a, b = max(a, s0), min(b, s1)
         if a > b:
             return
-        margin = (tb.outer_radius_um + 5 * float(np.max(sig(np.array([a, b]))))) / k
+        margin = (tb.outer_radius_um + 5 * wide(np.array([a, b]))) / k
     ss = np.linspace(a, b, int(np.clip((b - a) * math.hypot(*step_px) / 2, 8, 4000)))
     lv = np.clip(np.log2(np.maximum(1.0, sig(ss) / k / 3)), 0, 5)
     d_wall = tb.wall_transmission - 1.0
@@ -333,7 +343,7 @@ def _tube(img: F32, scene: Scene, view: View, focus_um: float) -> None:
         for ja, jb in zip(edges[::2], edges[1::2] - 1, strict=True):
             sa = float(ss[ja - 1]) if ja > 0 else a
             sb = float(ss[jb + 1]) if jb + 1 < len(ss) else b
-            reach = tb.outer_radius_um + 4.5 * float(np.max(sig(np.array([sa, sb]))))
+            reach = tb.outer_radius_um + 4.5 * wide(np.array([sa, sb]))
             corners = [
                 (s * gl * hx - e * hy * reach, s * gl * hy + e * hx * reach)
                 for s in (sa, sb)
@@ -354,12 +364,12 @@ def _tube(img: F32, scene: Scene, view: View, focus_um: float) -> None:
                 sigma = sig(s).astype(np.float32, copy=False)
                 lvp = np.clip(np.log2(np.maximum(1.0, sigma / (3 * k))), 0, 5)
                 weight = np.maximum(0.0, 1.0 - np.abs(lvp - level)) * ((s > sa) & (s < sb))
-                cross = d_wall * line(d, tb.outer_radius_um, sigma)
-                cross += d_lumen * line(d, tb.inner_radius_um, sigma)
+                cross = d_wall * line(d, tb.outer_radius_um, sigma, edge)
+                cross += d_lumen * line(d, tb.inner_radius_um, sigma, edge)
                 if sa * gl < 6 * reach:  # near the tip (its open end)
-                    cross *= phi(along / sigma)
+                    cross *= edge(along, sigma)
                 if (tb.length_um - sb) * gl < 6 * reach:  # near the far end
-                    cross *= 1.0 - phi((along - tb.length_um * gl) / sigma)
+                    cross *= 1.0 - edge(along - tb.length_um * gl, sigma)
                 # levels blend in the log domain: the factors of overlapping stretches multiply
                 factor = np.maximum(1.0 + cross, 1e-6)
                 out: F32 = np.exp(weight * np.log(factor)).astype(np.float32, copy=False)

@@ -17,7 +17,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, cast
+from typing import Any, Literal, cast
 
 import cv2
 import numpy as np
@@ -29,8 +29,15 @@ FA = NDArray[np.floating[Any]]
 Vec3 = tuple[float, float, float]
 Field2D = Callable[[F32, F32], F32]
 """A layer as a function of pixel coordinates ``u`` (shape ``(1, w)``) and ``v`` (``(h, 1)``)."""
+EdgeResponse = Callable[[FA, FA | float], FA]
+"""A point-spread family's step-edge response ``E(d, sigma)``: the fraction of the PSF on the
+near side of a straight edge at signed distance ``d`` (um), for the blur size ``sigma`` (um, the
+rms width of the PSF's core) of :meth:`Optics.sigma_um`. Increasing in ``d``, 1/2 at ``d = 0``,
+0 and 1 far on either side; keeps ``d``'s dtype."""
+PsfFamily = Literal["gaussian", "disc", "halo"]
 
 __all__ = [
+    "EdgeResponse",
     "Hole",
     "Optics",
     "Scene",
@@ -40,6 +47,10 @@ __all__ = [
     "View",
     "clip_box",
     "clip_segment",
+    "disc_fraction",
+    "edge_disc",
+    "edge_gaussian",
+    "edge_halo",
     "ellipse_nearest",
     "eval_box",
     "line",
@@ -69,21 +80,47 @@ class View:
 @dataclass(frozen=True)
 class Optics:
     """Blur: in-focus PSF ``sigma0_um``, ``beta`` (sigma per um of defocus), ``perspective_um``
-    (the distance D of weak perspective; ``math.inf`` is orthographic)."""
+    (the distance D of weak perspective; ``math.inf`` is orthographic), the point-spread family
+    ``psf`` (its halo's ``halo_fraction``, ``halo_scale``, ``halo_offset_um`` for ``"halo"``) and
+    ``dof_plateau_um``, the depth of field across which defocus does not count."""
 
     sigma0_um: float
     beta: float
     perspective_um: float = math.inf
+    psf: PsfFamily = "gaussian"
+    halo_fraction: float = 0.35
+    halo_scale: float = 3.0
+    halo_offset_um: float = 2.0
+    dof_plateau_um: float = 0.0
 
     def magnification(self, z_um: float) -> float:
         """``D/(D + z)``; 1 when orthographic."""
         return 1.0 if math.isinf(self.perspective_um) else self.perspective_um / (self.perspective_um + z_um)
 
     def sigma_um(self, dz_um: NDArray[np.floating] | float, pix_var: float) -> NDArray[np.floating]:
-        """Gaussian blur sigma (um) of a point ``dz_um`` from the focal plane (in its dtype)."""
+        """Blur size (um; the Gaussian's sigma, the rms width of every family's core) of a point
+        ``dz_um`` from the focal plane (in its dtype): ``sqrt(sigma0^2 + pix_var + (beta dz)^2)``,
+        with ``dz`` the defocus beyond the plateau, ``max(|dz| - dof_plateau_um/2, 0)``."""
         dz = np.asarray(dz_um)
+        if self.dof_plateau_um:
+            dz = np.maximum(np.abs(dz) - self.dof_plateau_um / 2, 0.0).astype(dz.dtype, copy=False)
         sigma: NDArray[np.floating] = np.sqrt(self.sigma0_um**2 + pix_var + (self.beta * dz) ** 2)
         return sigma
+
+    def extent_um(self, sigma: FA | float) -> FA | float:
+        """The blur size of the PSF's widest part for a core of ``sigma``: ``sigma`` itself but
+        for ``"halo"`` (``halo_scale sigma + halo_offset_um``). The renderer reaches 5 of it."""
+        if self.psf == "halo":
+            return self.halo_scale * sigma + self.halo_offset_um
+        return sigma
+
+    def edge_response(self) -> EdgeResponse:
+        """The family's step-edge response (chosen once per frame, outside the pixel loops)."""
+        if self.psf == "disc":
+            return edge_disc
+        if self.psf == "halo":
+            return edge_halo(self.halo_fraction, self.halo_scale, self.halo_offset_um)
+        return edge_gaussian
 
 
 @dataclass(frozen=True)
@@ -205,9 +242,61 @@ def _phi_table() -> F32:
     return table
 
 
-def line(d: FA, half_width: float, sigma: FA) -> FA:
-    """A box of ``2 half_width`` centred on ``d = 0`` blurred by ``sigma``."""
-    return phi((half_width - d) / sigma) - phi((-half_width - d) / sigma)
+def edge_gaussian(d: FA, sigma: FA | float) -> FA:
+    """A Gaussian PSF's edge response ``Phi(d / sigma)`` (the simulator's original model)."""
+    return phi(d / sigma)
+
+
+def disc_fraction(x: FA) -> FA:
+    """Fraction of a unit disc's area on the side ``t < x`` of the line ``t = x``:
+    ``(acos(-x) + x sqrt(1 - x^2)) / pi`` for ``|x| <= 1``, 0 below and 1 above; keeps dtype.
+    A 2-D float32 array is looked up in a table by ``cv2.remap`` (|error| < 1e-6), like :func:`phi`."""
+    if x.ndim == 2 and x.dtype == np.float32 and x.size >= 1024:
+        pos = x * np.float32(_DISC_N / 2)
+        pos += np.float32(_DISC_N / 2)
+        looked = cv2.remap(
+            _disc_table(), pos, np.zeros_like(pos), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        return cast(FA, looked)
+    c = np.clip(x, -1.0, 1.0)
+    out: FA = (np.arccos(-c) + c * np.sqrt(1.0 - c * c)) * (1.0 / math.pi)
+    return out
+
+
+_DISC_N = 8192
+
+
+@lru_cache(maxsize=1)
+def _disc_table() -> F32:
+    """:func:`disc_fraction` at ``-1 + 2 i / _DISC_N``, ``i = 0.._DISC_N``, as a one-row image."""
+    table = disc_fraction(np.linspace(-1.0, 1.0, _DISC_N + 1)).astype(np.float32)[None, :]
+    table.flags.writeable = False
+    return table
+
+
+def edge_disc(d: FA, sigma: FA | float) -> FA:
+    """A uniform disc's edge response, the disc of radius ``2 sigma`` (the disc whose rms width
+    is ``sigma``: with ``sigma`` from :meth:`Optics.sigma_um`, the geometric defocus disc
+    ``r = 2 beta |dz| = tan(asin NA) |dz|`` with the in-focus blur added in quadrature,
+    ``R^2 = r^2 + 4 (sigma0^2 + pixel^2)``). Exactly 0 and 1 beyond ``|d| = R``."""
+    return disc_fraction(d / (2 * sigma))
+
+
+def edge_halo(fraction: float, scale: float, offset_um: float) -> EdgeResponse:
+    """A Gaussian core with a wide Gaussian halo holding ``fraction`` of the light:
+    ``(1 - h) Phi(d / sigma) + h Phi(d / (scale sigma + offset_um))``."""
+    core, h = 1.0 - fraction, fraction
+
+    def edge(d: FA, sigma: FA | float) -> FA:
+        out: FA = core * phi(d / sigma) + h * phi(d / (scale * sigma + offset_um))
+        return out
+
+    return edge
+
+
+def line(d: FA, half_width: float, sigma: FA, edge: EdgeResponse = edge_gaussian) -> FA:
+    """A box of ``2 half_width`` centred on ``d = 0`` blurred by ``sigma`` (with ``edge``)."""
+    return edge(half_width - d, sigma) - edge(-half_width - d, sigma)
 
 
 def stride(sigma_px: float) -> int:

@@ -69,7 +69,14 @@ class World:
         opt = params.optics
         na, lam = opt.numerical_aperture, opt.wavelength_um
         self.optics = Optics(
-            0.21 * lam / na, na / (2 * math.sqrt(1 - na * na)), opt.perspective_distance_um or math.inf
+            0.21 * lam / na,
+            na / (2 * math.sqrt(1 - na * na)),
+            opt.perspective_distance_um or math.inf,
+            opt.psf,
+            opt.halo_fraction,
+            opt.halo_scale,
+            opt.halo_offset_um,
+            opt.dof_plateau_um,
         )
         self.depth_of_field_um = lam / (2 * na * na)
         pl = params.platform

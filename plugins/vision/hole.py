@@ -81,9 +81,6 @@ def locate_hole(
     h, w = img.shape
     kx, ky = scale_um_per_px[0] * f, scale_um_per_px[1] * f
     size_px = hole_diameter_um / min(kx, ky)
-    fine = cv2.GaussianBlur(img, (0, 0), 0.7)
-    coarse = cv2.GaussianBlur(img, (0, 0), max(size_px, 3.0))
-    dog = coarse - fine  # positive where darker than the surroundings
     allowed = np.ones((h, w), dtype=bool)
     if roi is not None:
         u0, v0, u1, v1 = (c // f for c in roi)
@@ -94,6 +91,16 @@ def locate_hole(
         (cu, cv), r = within
         vv, uu = np.ogrid[:h, :w]
         allowed &= (f * uu + (f - 1) / 2 - cu) ** 2 + (f * vv + (f - 1) / 2 - cv) ** 2 <= r * r
+    # The surroundings are averaged over the allowed region only (normalised convolution): near
+    # the sphere's limb, its dark band just outside the region would otherwise darken them, and a
+    # hole there would merge with the band into one long dark arc.
+    fine = cv2.GaussianBlur(img, (0, 0), 0.7)
+    weight_map = allowed.astype(np.float32)
+    sigma = max(size_px, 3.0)
+    coarse = cv2.GaussianBlur(img * weight_map, (0, 0), sigma) / np.maximum(
+        cv2.GaussianBlur(weight_map, (0, 0), sigma), np.float32(1e-3)
+    )
+    dog = coarse - fine  # positive where darker than the surroundings
     margin = int(size_px / 2)
     allowed[:margin, :] = allowed[-margin:, :] = False
     allowed[:, :margin] = allowed[:, -margin:] = False
