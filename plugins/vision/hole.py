@@ -91,39 +91,45 @@ def locate_hole(
         (cu, cv), r = within
         vv, uu = np.ogrid[:h, :w]
         allowed &= (f * uu + (f - 1) / 2 - cu) ** 2 + (f * vv + (f - 1) / 2 - cv) ** 2 <= r * r
-    # The surroundings are averaged over the allowed region only (normalised convolution): near
-    # the sphere's limb, its dark band just outside the region would otherwise darken them, and a
-    # hole there would merge with the band into one long dark arc.
-    fine = cv2.GaussianBlur(img, (0, 0), 0.7)
-    weight_map = allowed.astype(np.float32)
-    sigma = max(size_px, 3.0)
-    coarse = cv2.GaussianBlur(img * weight_map, (0, 0), sigma) / np.maximum(
-        cv2.GaussianBlur(weight_map, (0, 0), sigma), np.float32(1e-3)
-    )
-    dog = coarse - fine  # positive where darker than the surroundings
     margin = int(size_px / 2)
+    inside = allowed.copy()
     allowed[:margin, :] = allowed[-margin:, :] = False
     allowed[:, :margin] = allowed[:, -margin:] = False
     if not allowed.any():
         raise MeasurementError("hole: the search region is empty (roi or disc outside the frame)")
-    noise = 1.4826 * float(np.median(np.abs(dog[allowed] - np.median(dog[allowed]))))
-    dark = allowed & (dog > max(6 * noise, 0.01))
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8), connectivity=8)
-    best, best_score = 0, 0.0
-    for k in range(1, count):
-        extent = max(stats[k, cv2.CC_STAT_WIDTH], stats[k, cv2.CC_STAT_HEIGHT])
-        if not 0.4 * size_px <= extent <= 2.5 * size_px:
-            continue
-        score = float(dog[labels == k].sum())
-        if score > best_score:
-            best, best_score = k, score
-    if best == 0:
+    fine = cv2.GaussianBlur(img, (0, 0), 0.7)
+    sigma = max(size_px, 3.0)
+    # Two estimates of the surroundings: the plain blur, and the blur over the region only
+    # (normalised convolution). Near the sphere's limb the plain one is darkened by the limb's
+    # band just outside the region, and a hole there merges with the band into one long arc;
+    # the other is weighted by the hole itself where the region is narrow. The best-supported
+    # blob of a hole's size in either is the hole.
+    weight_map = inside.astype(np.float32)
+    surroundings = (
+        cv2.GaussianBlur(img, (0, 0), sigma),
+        cv2.GaussianBlur(img * weight_map, (0, 0), sigma)
+        / np.maximum(cv2.GaussianBlur(weight_map, (0, 0), sigma), np.float32(1e-3)),
+    )
+    best: tuple[float, NDArray[np.intp], NDArray[np.intp], F64] | None = None
+    for coarse in surroundings:
+        dog = coarse - fine  # positive where darker than the surroundings
+        noise = 1.4826 * float(np.median(np.abs(dog[allowed] - np.median(dog[allowed]))))
+        dark = allowed & (dog > max(6 * noise, 0.01))
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8), connectivity=8)
+        for k in range(1, count):
+            extent = max(stats[k, cv2.CC_STAT_WIDTH], stats[k, cv2.CC_STAT_HEIGHT])
+            if not 0.4 * size_px <= extent <= 2.5 * size_px:
+                continue
+            vs, us = np.nonzero(labels == k)
+            score = float(dog[vs, us].sum())
+            if best is None or score > best[0]:
+                best = (score, vs, us, dog[vs, us].astype(np.float64))
+    if best is None:
         raise MeasurementError(
             f"hole: no dark structure of about {hole_diameter_um:g} um ({size_px:.0f} px) in the "
             "search region; is the hole in focus and inside the region?"
         )
-    vs, us = np.nonzero(labels == best)
-    weight = dog[vs, us]
+    _, vs, us, weight = best
     cu = f * float((us * weight).sum() / weight.sum()) + (f - 1) / 2
     cv = f * float((vs * weight).sum() / weight.sum()) + (f - 1) / 2
     h, w = full.shape
