@@ -34,6 +34,17 @@ def _version() -> str:
     return f"microalign {ours} (Python {sys.version.split()[0]})"
 
 
+class _Version(argparse.Action):
+    """``--version``, looked up only when asked for (importlib.metadata costs ``--help`` ~20 ms)."""
+
+    def __init__(self, option_strings: list[str], dest: str, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: object, **kwargs: object) -> None:
+        print(_version())
+        parser.exit()
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="microalign",
@@ -47,7 +58,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar="MODULE",
         help="load a plugin module by name (repeatable)",
     )
-    p.add_argument("-V", "--version", action="version", version=_version())
+    p.add_argument("-V", "--version", action=_Version, help="print the version and exit")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     r = sub.add_parser("run", help="run a recipe", description="Run a recipe and record it.")
