@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from microalign.engine.errors import MicroalignError
-from microalign.engine.runs import _NAME, RunEntry, _glance_events, _when, find_runs, select_runs
+from microalign.engine.runs import _NAME, RunEntry, _glance_events, _live, _when, find_runs, select_runs
 from microalign.engine.show import _size
 
 __all__ = ["RECENT_S", "PruneReport", "Record", "format_prune", "parse_before", "prune", "prune_json"]
@@ -110,17 +110,13 @@ def parse_before(text: str) -> datetime:
 # ------------------------------------------------------------------ what must stay
 def _why_live(run_dir: Path) -> str | None:
     """Why the run in ``run_dir`` may be live, from its control socket; None if it is not."""
-    from microalign.engine.ctl import SOCKET_NAME, _at, request
+    from microalign.engine.ctl import SOCKET_NAME, _at
 
     path = run_dir / SOCKET_NAME
     if not os.path.lexists(path):
         return None
-    try:
-        reply = request(run_dir, "status", timeout_s=1.0)
-    except MicroalignError:
-        pass
-    else:
-        return f"{'paused' if reply.get('state') == 'paused' else 'running'}: its control socket answers"
+    if (state := _live(run_dir)) != "incomplete":
+        return f"{state}: its control socket answers"
     try:  # no answer: a killed run's socket refuses connections; anything else may be a live run
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
             probe.settimeout(1.0)
