@@ -85,3 +85,21 @@ def test_a_band_of_another_width_is_refused_not_measured() -> None:
     with pytest.raises(MeasurementError, match=r"^(tube: the sharp band at|no tube found)") as info:
         find_tube(img, scale_um_per_px=SCALE, outer_diameter_um=30.0)
     assert "30" in str(info.value)
+
+
+@pytest.mark.parametrize("at_um", [30.0, 60.0])
+@pytest.mark.parametrize("across_um", [0.0, 26.0], ids=["on the tube", "at a cross-section's end"])
+def test_a_dust_speck_does_not_cut_the_tube_in_two(at_um: float, across_um: float) -> None:
+    """An out-of-focus speck (a Gaussian 3 um in sigma, 25 % dark) on the tube, or where the
+    cross-sections take their background, breaks the band for a few um. The tube still runs to
+    the frame's edge, so it is found, and its axis as well as without the speck."""
+    img, tip, d_axis = capillary(80.0, 0.0, 1.6)
+    kx, ky = SCALE
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    centre = tip + at_um * d_axis + across_um * np.array([-d_axis[1], d_axis[0]])
+    r = np.hypot(u * kx - centre[0], v * ky - centre[1])
+    speck = 1 - 0.25 * np.exp(-0.5 * (r / 3.0) ** 2)
+    found = find_tube(img * speck, scale_um_per_px=SCALE, outer_diameter_um=2 * R_UM)
+    assert abs(_offset_px(found.point_px, tip, d_axis)) < 0.05
+    direction = np.array(found.direction_px) * np.array(SCALE)
+    assert math.degrees(math.acos(min(1.0, direction @ d_axis / np.linalg.norm(direction)))) < 0.2

@@ -184,20 +184,16 @@ def coarse_axis(img: F32, geom: TubeGeometry, radius: float) -> tuple[F64, F64]:
         raise _no_tube(
             geom, f"no pair of dark walls {2 * r_px:.0f} px apart (strongest {peak:.4f}/um, need 0.002)"
         )
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((resp >= 0.35 * resp.max()).astype(np.uint8))
+    # The band is the strongest elongated blob at the highest level that shows one: a compact
+    # dark thing (a dust speck about the tube's size) answers a wall pair in every direction and
+    # may outshine a faint or blurred tube, which then appears only at a lower level.
+    floor = 2e-3 * f * math.sqrt(geom.kx * geom.ky)
     best: tuple[float, F64, F64] | None = None
-    biggest = (0.0, 0.0)
-    for lab in (lab for lab in range(1, n) if stats[lab, cv2.CC_STAT_AREA] >= 2 * rc):
-        vi, ui = np.nonzero(labels == lab)
-        w = resp[vi, ui].astype(np.float64)
-        pts = np.column_stack([uc[ui], vc[vi]])
-        centre = (w[:, None] * pts).sum(0) / w.sum()
-        d = pts - centre
-        evals, evecs = np.linalg.eigh((w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / w.sum())
-        length, width = 4 * math.sqrt(max(evals[1], 0.0)), 4 * math.sqrt(max(evals[0], 0.0))
-        biggest = max(biggest, (length, width))
-        if length >= max(4 * r_px, 2.5 * width) and width <= 4 * r_px and (best is None or w.sum() > best[0]):
-            best = (float(w.sum()), centre, evecs[:, 1])
+    biggest = [0.0, 0.0]
+    for level in (max(fr * float(resp.max()), floor) for fr in (0.35, 0.15, 0.06)):
+        best = _elongated_blob(resp, level, uc, vc, r_px, rc, biggest)
+        if best is not None:
+            break
     if best is None:
         raise _no_tube(
             geom,
@@ -206,6 +202,29 @@ def coarse_axis(img: F32, geom: TubeGeometry, radius: float) -> tuple[F64, F64]:
         )
     k = np.array([geom.kx, geom.ky])
     return best[1] * k, best[2] * k / np.linalg.norm(best[2] * k)
+
+
+def _elongated_blob(
+    resp: F32, level: float, uc: F64, vc: F64, r_px: float, rc: float, biggest: list[float]
+) -> tuple[float, F64, F64] | None:
+    """The strongest blob of ``resp >= level`` shaped like a band (at least 4 radii long, at most 4
+    wide, 2.5 times longer than wide): ``(total response, centre px, unit direction px)``.
+    ``biggest`` is raised to the longest blob's ``[length, width]`` seen (for the error)."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((resp >= level).astype(np.uint8))
+    best: tuple[float, F64, F64] | None = None
+    for lab in (lab for lab in range(1, n) if stats[lab, cv2.CC_STAT_AREA] >= 2 * rc):
+        vi, ui = np.nonzero(labels == lab)
+        w = resp[vi, ui].astype(np.float64)
+        pts = np.column_stack([uc[ui], vc[vi]])
+        centre = (w[:, None] * pts).sum(0) / w.sum()
+        d = pts - centre
+        evals, evecs = np.linalg.eigh((w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / w.sum())
+        length, width = 4 * math.sqrt(max(evals[1], 0.0)), 4 * math.sqrt(max(evals[0], 0.0))
+        if (length, width) > tuple(biggest):
+            biggest[:] = [length, width]
+        if length >= max(4 * r_px, 2.5 * width) and width <= 4 * r_px and (best is None or w.sum() > best[0]):
+            best = (float(w.sum()), centre, evecs[:, 1])
+    return best
 
 
 class TubeStrip:
@@ -232,11 +251,17 @@ class TubeStrip:
         cv = (p[1] + self.s * t[1])[:, None] + (self.x * self.nrm[1])[None, :]
         uu, vv = (cu / geom.kx).astype(np.float32), (cv / geom.ky).astype(np.float32)
         vals = cv2.remap(img, uu, vv, cv2.INTER_CUBIC, None, cv2.BORDER_REPLICATE)
+        # The background of each row: a straight line through the levels at its two ends, each
+        # level a running median along the tube over two diameters of rows. The median keeps a
+        # step (a row's end crossing the sphere's limb) and drops a dip shorter than a diameter
+        # (a dust speck at the end), which would make the row look brighter than its background.
         m = max(4, round(0.2 * radius / self.h))
-        ends = np.r_[0:m, len(self.x) - m : len(self.x)]
-        pinv = np.linalg.pinv(np.column_stack([np.ones(2 * m), self.x[ends]])).astype(np.float32)
-        coef = vals[:, ends] @ pinv.T
-        bg = coef[:, :1] + coef[:, 1:] * self.x[None, :].astype(np.float32)
+        width = 4.0 * radius / (k * step)
+        left = _running_median(vals[:, :m].mean(axis=1), self.valid, width)
+        right = _running_median(vals[:, -m:].mean(axis=1), self.valid, width)
+        xl, xr = float(self.x[:m].mean()), float(self.x[-m:].mean())
+        slope = ((right - left) / (xr - xl)).astype(np.float32)
+        bg = left.astype(np.float32)[:, None] + slope[:, None] * (self.x - xl).astype(np.float32)[None, :]
         self.dark: F32 = (1.0 - vals / np.maximum(bg, np.float32(1e-6))).astype(np.float32)
         self.mass = _smooth(self.dark.sum(axis=1).astype(np.float64) * self.h, self.valid, 2.0)
         self.sharp = _template_sharpness(self.dark, self.valid, self.h, 5)
@@ -415,6 +440,28 @@ def _rows_inside(geom: TubeGeometry, centre_um: F64, half_um: F64, margin: float
         q = np.clip(((cu - a[:, 0]) * d[:, 0] + (cv - a[:, 1]) * d[:, 1]) / (d * d).sum(1), 0.0, 1.0)
         ok &= np.hypot(a[:, 0] + q * d[:, 0] - cu, a[:, 1] + q * d[:, 1] - cv) >= r + margin
     return ok
+
+
+def _running_median(y: F32 | F64, valid: NDArray[np.bool_], width: float) -> F64:
+    """Median of ``y`` over a window of ``width`` rows centred on each valid row, narrowed near the
+    ends of its valid run so that it stays centred (a one-sided window on a ramp of the background
+    would lag behind it): a step or a ramp is kept, a dip or a spike narrower than ``width / 2`` is
+    dropped. Invalid rows keep ``y``."""
+    out = np.asarray(y, dtype=np.float64).copy()
+    half = max(1, int(width // 2))
+    idx = np.arange(len(out))
+    # distance from each row to the nearest invalid row (or the strip's end) on either side
+    bad = np.flatnonzero(~valid)
+    left = idx - np.r_[-1, bad][np.searchsorted(np.r_[-1, bad], idx, side="right") - 1]
+    right = np.r_[bad, len(out)][np.searchsorted(np.r_[bad, len(out)], idx, side="left")] - idx
+    reach = np.where(valid, np.minimum(np.minimum(left, right) - 1, half), -1)
+    full = reach == half
+    if full.any():
+        windows = np.lib.stride_tricks.sliding_window_view(np.pad(out, half), 2 * half + 1)
+        out[full] = np.median(windows[full], axis=1)
+    for i in np.flatnonzero((reach > 0) & ~full):  # the few rows near a run's ends
+        out[i] = np.median(np.asarray(y, dtype=np.float64)[i - reach[i] : i + reach[i] + 1])
+    return out
 
 
 def _smooth(y: F64, mask: NDArray[np.bool_], sigma: float) -> F64:
