@@ -44,12 +44,12 @@ def modules_after(args: list[str]) -> set[str]:
 
 def test_help_imports_nothing_heavy() -> None:
     mods = modules_after(["--help"])
-    assert not {"numpy", "pydantic", "yaml", "cv2", "rerun"} & mods
+    assert not {"numpy", "pydantic", "yaml", "cv2", "rerun", "scipy"} & mods
 
 
-def test_validate_opens_no_device_and_imports_no_cv2_or_rerun(recipe) -> None:
+def test_validate_opens_no_device_and_imports_no_cv2_rerun_or_scipy(recipe) -> None:
     mods = modules_after(["validate", str(recipe)])
-    assert not {"cv2", "rerun"} & mods
+    assert not {"cv2", "rerun", "scipy"} & mods
     res = run_cli("validate", str(recipe))
     assert (res.returncode, res.stdout.strip()) == (0, f"{recipe}: ok (2 steps, 1 devices)")
 

@@ -56,8 +56,9 @@ FAMILIES = [
 ]
 
 
-@pytest.mark.parametrize("family", FAMILIES, ids=lambda f: f.id)
-def test_the_search_converges_on_every_point_spread_family(family: Family) -> None:
+def _search_all(family: Family, max_frames: int) -> tuple[list[float], int]:
+    """Errors over 40 seeded curves, and how many searches converged; a converged search must be
+    within its tolerance (a small stated sigma on a wrong peak is the failure that matters)."""
     errors, converged = [], 0
     for seed in range(40):
         rng = np.random.default_rng(seed)
@@ -66,12 +67,28 @@ def test_the_search_converges_on_every_point_spread_family(family: Family) -> No
         def at(z: float, z0: float = z0, rng: np.random.Generator = rng) -> float:
             return (1000 * family.shape(z - z0) + 50) * (1 + 0.01 * float(rng.normal()))
 
-        result = search_focus(at, 0.0, 30.0, tolerance_um=TOLERANCE_UM, max_frames=12)
-        assert len(result.samples) <= 12
+        result = search_focus(at, 0.0, 30.0, tolerance_um=TOLERANCE_UM, max_frames=max_frames)
+        assert len(result.samples) <= max_frames
         error = abs(result.best_um - z0)
         errors.append(error)
         if result.converged:
             converged += 1
             assert error <= TOLERANCE_UM, f"seed {seed}: converged ({result.peak_fit}) but {error:.3f} um off"
+    return errors, converged
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=lambda f: f.id)
+def test_the_search_converges_on_every_point_spread_family(family: Family) -> None:
+    errors, converged = _search_all(family, 12)
+    assert converged >= 38, f"{converged} of 40 converged"
+    assert float(np.mean(errors)) <= family.mean_error_um
+
+
+@pytest.mark.parametrize("family", FAMILIES[:3], ids=lambda f: f.id)
+def test_eight_frames_suffice_where_the_peak_stands_well_above_its_tails(family: Family) -> None:
+    """The equator's focus in the shipped recipes has 8 frames. A flat top across the depth of
+    field misfits the edge model on both slopes alike, which inflated its 1-sigma past the
+    tolerance in every search; the plateau model fits it and states a sigma that holds."""
+    errors, converged = _search_all(family, 8)
     assert converged >= 38, f"{converged} of 40 converged"
     assert float(np.mean(errors)) <= family.mean_error_um

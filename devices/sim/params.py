@@ -122,6 +122,22 @@ class SphereParams(_Model):
     interior_transmission: float = Field(
         0.8, ge=0, le=1, description="Transmission of the sphere inside the band."
     )
+    limb_halo_contrast: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="A bright refraction ring at the limb, as transmission added to what it lies on "
+        "(light the shell's edge bends into a narrow ring); 0: none.",
+    )
+    limb_halo_width_um: float = Field(
+        2.0, gt=0, description="Width of the limb's bright ring (used when limb_halo_contrast > 0)."
+    )
+    limb_halo_side: Literal["outside", "inside"] = Field(
+        "outside",
+        description="Where the limb's bright ring lies: 'outside' the silhouette (from it outwards: the "
+        "silhouette stays the step into the dark band) or 'inside', between the refraction band and "
+        "the interior.",
+    )
 
 
 class HoleParams(_Model):
@@ -160,8 +176,59 @@ class TubeParams(_Model):
     standoff_um: float = Field(100.0, description="Tip distance from the hole centre when tip_um is None.")
     wall_transmission: float = Field(0.3, ge=0, le=1, description="Transmission of the walls seen edge-on.")
     lumen_transmission: float = Field(
-        0.92, ge=0, le=1, description="Transmission of the tube between its walls."
+        0.92,
+        ge=0,
+        le=1.5,
+        description="Transmission of the tube between its walls; above 1 the capillary focuses light "
+        "into its lumen (brighter than the background, clipped at full scale by the sensor).",
     )
+    wall_edge_width_um: float | None = Field(
+        None,
+        gt=0,
+        description="Width of the dark band at each wall's outer surface (grazing rays refracted out "
+        "of the aperture): None: the whole wall is dark (wall_transmission across wall_thickness_um); "
+        "a width below wall_thickness_um: only that band, the rest of the wall transmitting "
+        "wall_glass_transmission.",
+    )
+    wall_glass_transmission: float = Field(
+        0.9,
+        ge=0,
+        le=1.5,
+        description="Transmission of the wall's glass between its outer dark band and the inner wall "
+        "(used only with wall_edge_width_um).",
+    )
+    halo_contrast: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="A bright refraction halo just outside each outer wall (Becke-like), as "
+        "transmission added to the background's 1; 0: none.",
+    )
+    halo_width_um: float = Field(
+        1.5, gt=0, description="Width of the halo outside each wall (used when halo_contrast > 0)."
+    )
+    inner_wall_contrast: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="Darkness of the inner wall's line (a second, thinner dark line wall_thickness_um "
+        "inside each outer edge), relative to what it lies on; 0: none.",
+    )
+    inner_wall_width_um: float = Field(
+        0.4,
+        gt=0,
+        description="Width of the inner wall's line, centred on the inner wall (used when "
+        "inner_wall_contrast > 0; at most wall_thickness_um).",
+    )
+
+    @model_validator(mode="after")
+    def _glass_only_with_edge(self) -> TubeParams:
+        if "wall_glass_transmission" in self.model_fields_set and self.wall_edge_width_um is None:
+            raise ValueError(
+                "wall_glass_transmission is used only with wall_edge_width_um (without it the whole "
+                "wall transmits wall_transmission): give wall_edge_width_um or leave it out"
+            )
+        return self
 
 
 class PlatformParams(_Model):
@@ -251,6 +318,27 @@ class SensorParams(_Model):
     )
     vignetting: float = Field(0.0, ge=0, lt=1, description="Relative light loss at the corners.")
     dust_specks: int = Field(0, ge=0, le=500, description="Out-of-focus dust specks per camera.")
+    prnu: float = Field(
+        0.0,
+        ge=0,
+        le=0.2,
+        description="Photo-response non-uniformity: per-pixel gain spread, relative rms (e.g. 0.01); "
+        "fixed per camera for a seed.",
+    )
+    dsnu: float = Field(
+        0.0,
+        ge=0,
+        le=0.1,
+        description="Dark-signal non-uniformity: per-pixel offset spread, rms as a fraction of full "
+        "scale (zero mean: the black level is subtracted); fixed per camera for a seed.",
+    )
+    hot_pixels: int = Field(
+        0,
+        ge=0,
+        le=100000,
+        description="Hot pixels per camera: fixed pixels with a dark signal of 5 % to 100 % of full "
+        "scale (log-uniform), at most one pixel in a hundred.",
+    )
 
 
 class CameraParams(_Model):
@@ -341,6 +429,50 @@ class BenchParams(_Model):
             raise ValueError("hole.diameter_um must be smaller than the sphere's diameter")
         if self.tube.wall_thickness_um >= self.tube.outer_diameter_um / 2:
             raise ValueError("tube.wall_thickness_um must be less than the tube's outer radius")
+        tb = self.tube
+        if tb.wall_edge_width_um is not None and tb.wall_edge_width_um >= tb.wall_thickness_um:
+            raise ValueError(
+                f"tube.wall_edge_width_um {tb.wall_edge_width_um} must be less than "
+                f"tube.wall_thickness_um {tb.wall_thickness_um} (the band lies within the wall)"
+            )
+        if tb.inner_wall_contrast > 0 and tb.inner_wall_width_um > tb.wall_thickness_um:
+            raise ValueError(
+                f"tube.inner_wall_width_um {tb.inner_wall_width_um} must be at most "
+                f"tube.wall_thickness_um {tb.wall_thickness_um}: the inner wall's line is thinner than the wall"
+            )
+        if (
+            tb.inner_wall_contrast > 0
+            and tb.wall_edge_width_um is not None
+            and tb.wall_edge_width_um + tb.inner_wall_width_um / 2 > tb.wall_thickness_um
+        ):
+            raise ValueError(
+                f"tube: the outer dark band (wall_edge_width_um {tb.wall_edge_width_um}) and half the "
+                f"inner wall's line (inner_wall_width_um {tb.inner_wall_width_um}) must fit in "
+                f"wall_thickness_um {tb.wall_thickness_um}"
+            )
+        if (
+            tb.inner_wall_contrast > 0
+            and tb.inner_wall_width_um >= tb.outer_diameter_um - 2 * tb.wall_thickness_um
+        ):
+            raise ValueError(
+                f"tube.inner_wall_width_um {tb.inner_wall_width_um} must be less than the lumen's "
+                "diameter (outer_diameter_um - 2 wall_thickness_um)"
+            )
+        sp = self.sphere
+        if sp.limb_halo_contrast > 0 and sp.limb_halo_side == "inside":
+            depth = 2 * sp.edge_band_um + sp.limb_halo_width_um
+            if depth >= sp.radius_um:
+                raise ValueError(
+                    f"sphere: the inside limb ring reaches {depth} um in (2 edge_band_um + "
+                    f"limb_halo_width_um), beyond the radius {sp.radius_um} um"
+                )
+        for name, cam in self.cameras.items():
+            w, h = cam.image_size_px
+            if self.sensor.hot_pixels > w * h // 100:
+                raise ValueError(
+                    f"sensor.hot_pixels {self.sensor.hot_pixels} is more than one pixel in a hundred "
+                    f"of camera {name!r}'s {w} x {h} frame ({w * h // 100})"
+                )
         pl = self.platform
         for axis, value, (lo, hi) in zip(
             "xy", pl.initial_deg, (pl.limits_x_deg, pl.limits_y_deg), strict=True

@@ -17,6 +17,16 @@ sphere's projected circle, in um), with a faint inner ring at the shell's inner 
 rim and bottom are dark lines (the rim's centre line is the projected rim circle) around a
 slightly brighter opening, with the visible part of the bore darker; the tube is a band whose
 walls are dark (the outer edge of each wall is the tube's silhouette, ``R_o`` from the axis).
+
+Optional families, each off by default (and then drawing nothing: default frames stay bit for
+bit what they were before the families existed), so that the measurement can be tested on image
+models it was not tuned to: the capillary (a lumen brighter than the background, a bright halo
+outside the walls, the inner wall's dark line, a wall dark only at its outer surface: more zones
+of the tube's profile, :meth:`Tube.zones`), a bright ring on the sphere's limb (two more steps
+of its profile), and the sensor's fixed pattern: per-pixel gain (PRNU, folded into the cached
+background, which every layer multiplies), offsets (DSNU) and hot pixels (added after the
+layers: a dark signal does not pass through the sample). The patterns are drawn from the
+camera's own seed, never from ``rng``.
 """
 
 from __future__ import annotations
@@ -63,12 +73,60 @@ def render(
     _sphere(img, scene, view, sensor, focus_um, edge)
     _hole(img, scene, view, focus_um, edge)
     _tube(img, scene, view, focus_um, edge)
+    dark = _dsnu(view.size, sensor)
+    if dark is not None:  # dark signal: added to the light, whatever the scene
+        cv2.add(img, dark, dst=img)
+        cv2.threshold(img, 0.0, 0.0, cv2.THRESH_TOZERO, dst=img)  # the output clamps at black
+    hot = _hot_pixels(view.size, sensor)
+    if hot is not None:  # a few pixels: added where they are, not over the whole frame
+        flat = img.reshape(-1)
+        flat[hot[0]] += hot[1]
     return _expose(img, sensor, rng)
+
+
+def _pattern_rng(sensor: Sensor, stream: int) -> np.random.Generator:
+    """The Generator of one of the camera's fixed patterns (1 gain, 2 offsets, 3 hot pixels):
+    seeded by the camera's own seed alone, so that every frame of the camera shows the same
+    pattern and the two cameras different ones; one stream per pattern, so that turning one on
+    changes none of the others (nor the dust, which draws from the seed itself)."""
+    return np.random.default_rng(np.random.SeedSequence([sensor.dust_seed, stream]))
+
+
+@lru_cache(maxsize=4)
+def _dsnu(size: tuple[int, int], sensor: Sensor) -> F32 | None:
+    """Per-pixel dark-signal offsets (DN), fixed per camera: Gaussian of rms ``dsnu`` of full
+    scale, zero mean (the black level is subtracted, as a camera's offset correction does).
+    None when off. Read-only."""
+    if not sensor.dsnu:
+        return None
+    w, h = size
+    full = (1 << sensor.bit_depth) - 1
+    out = (sensor.dsnu * full * _pattern_rng(sensor, 2).standard_normal((h, w))).astype(np.float32)
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=4)
+def _hot_pixels(size: tuple[int, int], sensor: Sensor) -> tuple[NDArray[np.intp], F32] | None:
+    """The hot pixels, fixed per camera: flat indices (distinct) and their dark signal (DN).
+    Dark currents of defective pixels spread over decades: log-uniform from 5 % to 100 % of
+    full scale (the brightest saturate). None when off. Read-only."""
+    if not sensor.hot_pixels:
+        return None
+    w, h = size
+    full = (1 << sensor.bit_depth) - 1
+    rng = _pattern_rng(sensor, 3)
+    where = rng.choice(w * h, size=sensor.hot_pixels, replace=False).astype(np.intp)
+    signal = (full * np.exp(rng.uniform(math.log(0.05), 0.0, where.size))).astype(np.float32)
+    for arr in (where, signal):
+        arr.flags.writeable = False
+    return where, signal
 
 
 @lru_cache(maxsize=4)
 def _background(view: View, sensor: Sensor) -> F32:
-    """Expected signal (DN) with no object: level, gradient, vignetting and dust. Read-only."""
+    """Expected signal (DN) with no object: level, gradient, vignetting, dust and the pixels'
+    gains (PRNU). Read-only."""
     w, h = view.size
     x = ((np.arange(w) - (w - 1) / 2) / w)[None, :]
     y = ((np.arange(h) - (h - 1) / 2) / h)[:, None]
@@ -76,6 +134,9 @@ def _background(view: View, sensor: Sensor) -> F32:
     bg = level * (1.0 + sensor.gradient[0] * x + sensor.gradient[1] * y)
     if sensor.vignetting:
         bg = bg * (1.0 - sensor.vignetting * (x * x + y * y) / 0.5)
+    if sensor.prnu:  # every layer multiplies the background: a gain here is a gain on the light
+        gain = 1.0 + sensor.prnu * _pattern_rng(sensor, 1).standard_normal((h, w))
+        bg = bg * np.maximum(gain, 0.0)
     rng = np.random.default_rng(sensor.dust_seed)
     for _ in range(sensor.dust_specks):  # static specks on the sensor window: never in focus
         cu, cv = rng.uniform(0, w), rng.uniform(0, h)
@@ -326,24 +387,24 @@ def _tube(img: F32, scene: Scene, view: View, focus_um: float, edge: EdgeRespons
         return float(np.max(opt.extent_um(sig(s))))
 
     s0, s1 = -5 * wide(0.0) / gl, tb.length_um + 5 * wide(tb.length_um) / gl
-    margin = tb.outer_radius_um / k
+    r_ext = tb.outer_extent_um()  # the outer radius, or the halo's outer edge
+    margin = r_ext / k
     for _ in range(2):  # widen the image by the blur reached at the ends of the visible part
         a, b = clip_segment((ut, vt), step_px, (-margin, -margin), (w_img - 1 + margin, h_img - 1 + margin))
         a, b = max(a, s0), min(b, s1)
         if a > b:
             return
-        margin = (tb.outer_radius_um + 5 * wide(np.array([a, b]))) / k
+        margin = (r_ext + 5 * wide(np.array([a, b]))) / k
     ss = np.linspace(a, b, int(np.clip((b - a) * math.hypot(*step_px) / 2, 8, 4000)))
     lv = np.clip(np.log2(np.maximum(1.0, sig(ss) / k / 3)), 0, 5)
-    d_wall = tb.wall_transmission - 1.0
-    d_lumen = tb.lumen_transmission - tb.wall_transmission
+    (r_first, d_first), *steps = tb.cross_steps()
     for level in range(6):
         on = np.abs(lv - level) < 1
         edges = np.flatnonzero(np.diff(np.concatenate(([0], on.astype(np.int8), [0]))))
         for ja, jb in zip(edges[::2], edges[1::2] - 1, strict=True):
             sa = float(ss[ja - 1]) if ja > 0 else a
             sb = float(ss[jb + 1]) if jb + 1 < len(ss) else b
-            reach = tb.outer_radius_um + 4.5 * wide(np.array([sa, sb]))
+            reach = r_ext + 4.5 * wide(np.array([sa, sb]))
             corners = [
                 (s * gl * hx - e * hy * reach, s * gl * hy + e * hx * reach)
                 for s in (sa, sb)
@@ -364,8 +425,9 @@ def _tube(img: F32, scene: Scene, view: View, focus_um: float, edge: EdgeRespons
                 sigma = sig(s).astype(np.float32, copy=False)
                 lvp = np.clip(np.log2(np.maximum(1.0, sigma / (3 * k))), 0, 5)
                 weight = np.maximum(0.0, 1.0 - np.abs(lvp - level)) * ((s > sa) & (s < sb))
-                cross = d_wall * line(d, tb.outer_radius_um, sigma, edge)
-                cross += d_lumen * line(d, tb.inner_radius_um, sigma, edge)
+                cross = d_first * line(d, r_first, sigma, edge)
+                for radius, delta in steps:
+                    cross += delta * line(d, radius, sigma, edge)
                 if sa * gl < 6 * reach:  # near the tip (its open end)
                     cross *= edge(along, sigma)
                 if (tb.length_um - sb) * gl < 6 * reach:  # near the far end

@@ -127,7 +127,11 @@ class Optics:
 class Sensor:
     """Exposure: ``background_level`` (fraction of full scale), ``full_well_e`` and
     ``read_noise_e`` (electrons), ``gradient`` (relative change across the width, height),
-    ``vignetting`` (relative loss at the corners), ``dust_specks`` (count, seeded by ``dust_seed``)."""
+    ``vignetting`` (relative loss at the corners), ``dust_specks`` (count, seeded by ``dust_seed``),
+    and the fixed pattern: ``prnu`` (per-pixel gain, relative rms), ``dsnu`` (per-pixel offset,
+    rms fraction of full scale) and ``hot_pixels`` (count). ``dust_seed`` is the camera's own
+    seed: every fixed pattern is drawn from it (each from a stream of its own, so that turning
+    one on leaves the others as they were), never from a frame's Generator."""
 
     bit_depth: int = 8
     background_level: float = 0.78
@@ -138,6 +142,9 @@ class Sensor:
     vignetting: float = 0.0
     dust_specks: int = 0
     dust_seed: int = 0
+    prnu: float = 0.0
+    dsnu: float = 0.0
+    hot_pixels: int = 0
 
 
 @dataclass(frozen=True)
@@ -170,7 +177,12 @@ class Hole:
 @dataclass(frozen=True)
 class Tube:
     """A glass tube: tip ``tip_um`` (M), unit ``axis`` from the tip towards the body, radii,
-    length, and the transmissions of its walls and lumen."""
+    length, the transmissions of its walls and lumen (the lumen's may exceed 1: a capillary
+    focuses light), and the capillary's optional extras: the wall dark only in a band
+    ``wall_edge_um`` wide at its outer surface, the glass inside it at ``wall_glass_transmission``
+    (None: dark across the wall); a bright halo ``halo_width_um`` wide outside each outer wall
+    (``halo_contrast``, transmission added to 1); a dark line ``inner_wall_width_um`` wide on
+    each inner wall (``inner_wall_contrast``, a relative darkening of what it lies on)."""
 
     tip_um: Vec3
     axis: Vec3
@@ -179,6 +191,57 @@ class Tube:
     length_um: float
     wall_transmission: float
     lumen_transmission: float
+    halo_contrast: float = 0.0
+    halo_width_um: float = 1.5
+    inner_wall_contrast: float = 0.0
+    inner_wall_width_um: float = 0.4
+    wall_edge_um: float | None = None
+    wall_glass_transmission: float = 0.9
+
+    def zones(self) -> tuple[tuple[float, float], ...]:
+        """The profile across the tube before blur, as ``(radius_um, transmission)`` from the
+        outside in: the transmission at distance ``d`` from the axis is that of the innermost
+        zone whose radius exceeds ``|d|`` (1 beyond the first)."""
+        r_o, r_i = self.outer_radius_um, self.inner_radius_um
+        zones = [(r_o, self.wall_transmission)]
+        if self.wall_edge_um is not None:
+            zones.append((r_o - self.wall_edge_um, self.wall_glass_transmission))
+        zones.append((r_i, self.lumen_transmission))
+        if self.halo_contrast > 0:
+            zones.insert(0, (r_o + self.halo_width_um, 1.0 + self.halo_contrast))
+        if self.inner_wall_contrast > 0:  # both sides of R_i darkened by the factor 1 - c
+            hw = self.inner_wall_width_um / 2
+            zones = _darken(zones, r_i - hw, r_i + hw, 1.0 - self.inner_wall_contrast)
+        return tuple(zones)
+
+    def cross_steps(self) -> tuple[tuple[float, float], ...]:
+        """:meth:`zones` as steps ``(radius_um, delta)``: the transmission is
+        ``1 + sum(delta for radius > |d|)``, each step drawn as a blurred centred box. Without
+        the extras: the wall's step at ``R_o`` and the lumen's at ``R_i``, exactly the two terms
+        the tube always had (so that default frames stay bit for bit what they were)."""
+        steps, outside = [], 1.0
+        for radius, t in self.zones():
+            steps.append((radius, t - outside))
+            outside = t
+        return tuple(steps)
+
+    def outer_extent_um(self) -> float:
+        """How far from the axis the tube's profile reaches (before blur)."""
+        return self.zones()[0][0]
+
+
+def _darken(
+    zones: list[tuple[float, float]], lo: float, hi: float, factor: float
+) -> list[tuple[float, float]]:
+    """``zones`` (outside in) with the transmission between radii ``lo`` and ``hi`` multiplied
+    by ``factor``, the zones split at ``lo`` and ``hi``."""
+    radii = sorted({r for r, _ in zones} | {lo, hi}, reverse=True)
+    out = []
+    for r in radii:  # the new zone reaches from r in to the next radius
+        inside = [t for rz, t in zones if rz >= r]  # the zones reaching out to r or beyond
+        t = inside[-1] if inside else 1.0
+        out.append((r, t * factor if lo < r <= hi else t))
+    return out
 
 
 @dataclass(frozen=True)

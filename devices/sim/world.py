@@ -118,6 +118,9 @@ class World:
                 s.vignetting,
                 s.dust_specks,
                 params.seed * 7919 + zlib.crc32(c.encode()),
+                s.prnu,
+                s.dsnu,
+                s.hot_pixels,
             )
             for c in params.cameras
         }
@@ -170,13 +173,19 @@ class World:
         edge, inner = sp.edge_transmission, sp.interior_transmission
         mid = (edge + inner) / 2
         e = sp.shell_thickness_um
-        steps = (
+        steps: tuple[tuple[float, float], ...] = (
             (0.0, edge - 1.0),
             (-sp.edge_band_um, mid - edge),
             (-2 * sp.edge_band_um, inner - mid),
             (-e + 0.5, -0.2 * inner),
             (-e - 0.5, 0.2 * inner),
         )
+        if sp.limb_halo_contrast > 0:  # a bright ring, +c across its width, on either side of the band
+            c, wr = sp.limb_halo_contrast, sp.limb_halo_width_um
+            outer = wr if sp.limb_halo_side == "outside" else -2 * sp.edge_band_um
+            steps = (*steps, (outer, c), (outer - wr, -c))
+        # the renderer reads the profile's reach from its first and last steps: keep them in order
+        steps = tuple(sorted(steps, key=lambda step: -step[0]))
         sphere = Sphere(_vec(self.sphere_centre_um()), sp.radius_um, steps)
         hole = Hole(
             _vec(self.hole_centre_um()),
@@ -198,6 +207,12 @@ class World:
             tb.length_um,
             tb.wall_transmission,
             tb.lumen_transmission,
+            tb.halo_contrast,
+            tb.halo_width_um,
+            tb.inner_wall_contrast,
+            tb.inner_wall_width_um,
+            tb.wall_edge_width_um,
+            tb.wall_glass_transmission,
         )
         return Scene(sphere, hole, tube, self.optics)
 

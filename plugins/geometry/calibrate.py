@@ -22,7 +22,8 @@ The solution, in three stages:
 2. ``r_u = n / k_x`` and ``r_v = o / k_y`` give ``k_x = 1/|r_u|``, ``k_y = 1/|r_v|`` and the start
    rotation: the nearest proper rotation (SVD polar factor) of ``[n o n x o]``. The raw rows are
    not perpendicular in noisy data; :attr:`CameraCalibration.orthogonality_deg` says by how much.
-3. Gauss-Newton over the constrained model: the rotation ``R = R0 exp([w]_x)`` (``w`` a small
+3. Nonlinear least squares (scipy's trust-region reflective solver, analytic Jacobian, the scales
+   bounded > 0) over the constrained model: the rotation ``R = R0 exp([w]_x)`` (``w`` a small
    rotation in the camera's own frame: ``w_1`` about n, ``w_2`` about o, ``w_3`` about a), the two
    scales and the centroid offsets ``c_u, c_v (, c_f)``; 7 parameters (8 with focus). This is the
    true least-squares solution with ``R`` a rotation, not a projection of an unconstrained one.
@@ -76,7 +77,8 @@ MIN_POINTS = 4
 _RANK_TOL = 1e-9
 """Singular values of the centred, scaled displacements below this fraction of the largest
 count as zero: the moves do not span that direction."""
-_MAX_ITER = 60
+_MAX_EVALUATIONS = 60
+"""Budget of residual evaluations for one constrained fit (it takes about five from the linear start)."""
 _MAX_WEIGHT_ITER = 30
 _MAX_FOCUS_WEIGHT = 1e6
 """Cap on ``sigma_px / sigma_f`` (px per um) when a channel's residuals are (nearly) zero."""
@@ -244,47 +246,77 @@ def _predict(state: _State, q_src: Array, focus: bool) -> tuple[Array, Array]:
     return np.concatenate(preds), np.vstack(jacs)
 
 
-def _apply(state: _State, step: Array) -> _State:
-    return _State(rot=state.rot @ _rodrigues(step[0:3]), k=state.k + step[3:5], c=state.c + step[5:])
+def _right_jacobian(w: Array) -> Array:
+    """``J_r(w)`` with ``exp([w + dw]_x) = exp([w]_x) exp([J_r(w) dw]_x)`` to first order: maps a
+    change of the solver's rotation vector onto the small rotation in the camera's frame that
+    :func:`_predict` differentiates by."""
+    theta = float(np.linalg.norm(w))
+    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta < 1e-8:
+        series: Array = np.eye(3) - 0.5 * k + (k @ k) / 6.0
+        return series
+    out: Array = (
+        np.eye(3)
+        - ((1.0 - math.cos(theta)) / theta**2) * k
+        + ((theta - math.sin(theta)) / theta**3) * (k @ k)
+    )
+    return out
 
 
-def _gauss_newton(
+def _constrained_fit(
     name: str, state: _State, centred: Array, obs: Array, weights: Array, focus: bool
 ) -> tuple[_State, Array, Array]:
-    """Minimise ``sum (weights (obs - pred))^2``; returns the state, the weighted Jacobian and
-    the unweighted residuals at the solution."""
-    tol = 1e-12 * max(1.0, float(np.max(np.abs(obs))))
-    pred, jac = _predict(state, centred, focus)
-    res = obs - pred
-    cost = float(np.sum((weights * res) ** 2))
-    for _ in range(_MAX_ITER):
-        jw = jac * weights[:, None]
-        col = np.linalg.norm(jw, axis=0)
-        col[col == 0] = 1.0
-        step_s, *_ = np.linalg.lstsq(jw / col, weights * res, rcond=None)
-        step = step_s / col
-        change = float(np.max(np.abs(jw @ step)))
-        factor = 1.0
-        for _halving in range(40):
-            trial = _apply(state, factor * step)
-            if np.all(trial.k > 0):
-                t_pred, t_jac = _predict(trial, centred, focus)
-                t_res = obs - t_pred
-                t_cost = float(np.sum((weights * t_res) ** 2))
-                if t_cost <= cost * (1.0 + 1e-12) + tol**2:
-                    break
-            factor *= 0.5
-        else:
-            break  # no step lowers the cost: at the minimum to rounding
-        state, jac, res, cost = trial, t_jac, t_res, t_cost
-        if change * factor <= max(tol, 1e-10 * math.sqrt(cost / max(len(obs), 1))):
-            return state, jac * weights[:, None], res
-    else:
+    """Minimise ``sum (weights (obs - pred))^2`` from ``state`` over ``x = [w, k, c]`` with
+    ``R = state.rot exp([w]_x)``; returns the state, the weighted Jacobian and the unweighted
+    residuals at the solution.
+
+    scipy's trust-region reflective solver, scaled by the Jacobian's columns (radians, um/px and
+    px side by side), the scales bounded > 0 as the old step halving kept them. Only the step test
+    stops it: a step, taken or refused, below ``1e-15 |x|`` (``|x|`` is mostly the offsets, px).
+    That is the rounding floor: near the minimum the steps shrink to rounding and refused ones
+    shrink the trust region until they pass it, so the fit goes to rounding as before. The
+    Jacobian returned is :func:`_predict`'s at the solution, in the small rotation about the
+    solved axes, so the covariance keeps its meaning."""
+    from scipy.optimize import least_squares
+
+    n_par = len(state.c) + 5
+
+    def at(x: Array) -> _State:
+        return _State(rot=state.rot @ _rodrigues(x[0:3]), k=x[3:5], c=x[5:])
+
+    def residuals(x: Array) -> Array:
+        out: Array = weights * (obs - _predict(at(x), centred, focus)[0])
+        return out
+
+    def jacobian(x: Array) -> Array:
+        jac = _predict(at(x), centred, focus)[1]
+        jac[:, 0:3] = jac[:, 0:3] @ _right_jacobian(x[0:3])
+        out: Array = -weights[:, None] * jac
+        return out
+
+    lower = np.full(n_par, -np.inf)
+    lower[3:5] = 0.0  # the scales k_x, k_y (um/px) are positive
+    x0 = np.concatenate([np.zeros(3), state.k, state.c])
+    sol = least_squares(
+        residuals,
+        x0,
+        jac=jacobian,
+        bounds=(lower, np.inf),
+        method="trf",
+        x_scale="jac",
+        xtol=1e-15,
+        ftol=None,
+        gtol=None,
+        max_nfev=_MAX_EVALUATIONS,
+    )
+    if sol.status <= 0:
         raise FitError(
-            f"camera {name!r}: the constrained fit did not converge in {_MAX_ITER} Gauss-Newton iterations; "
+            f"camera {name!r}: the constrained fit did not converge in {_MAX_EVALUATIONS} evaluations; "
             "the moves or image positions are inconsistent with one orthographic camera"
         )
-    return state, jac * weights[:, None], res
+    solved = at(sol.x)
+    pred, jac = _predict(solved, centred, focus)
+    return solved, jac * weights[:, None], obs - pred
 
 
 def _hat_diagonal(jw: Array) -> Array:
@@ -366,7 +398,7 @@ def solve_camera(
     rot0, _ = nearest_rotation(np.column_stack([n0, o0, a0]))
     state = _State(rot=rot0, k=k0, c=np.array(coef[3, :], dtype=np.float64))
 
-    # 3. constrained Gauss-Newton, with the focus rows weighted by ratio = sigma_px / sigma_f
+    # 3. constrained least squares, with the focus rows weighted by ratio = sigma_px / sigma_f
     obs = np.concatenate(obs_cols)
     px_rows = np.arange(len(obs)) < 2 * n_pts
     est_px = est_f = 0.0
@@ -375,7 +407,7 @@ def solve_camera(
         est_f = math.sqrt(float(np.sum(lin_res[:, 2] ** 2)) / (n_pts - 4))
     ratio = _ratio(point_sigma_px or est_px, focus_sigma_um or est_f, float(np.mean(k0))) if focus else 0.0
     weights = np.where(px_rows, 1.0, ratio)
-    state, jw, res = _gauss_newton(name, state, centred, obs, weights, focus)
+    state, jw, res = _constrained_fit(name, state, centred, obs, weights, focus)
     if focus:
         # variance components: refit with the sigmas the residuals give, to a fixed point
         for _ in range(_MAX_WEIGHT_ITER if point_sigma_px is None or focus_sigma_um is None else 0):
@@ -387,7 +419,7 @@ def solve_camera(
                 break
             ratio = new
             weights = np.where(px_rows, 1.0, ratio)
-            state, jw, res = _gauss_newton(name, state, centred, obs, weights, focus)
+            state, jw, res = _constrained_fit(name, state, centred, obs, weights, focus)
 
     # the covariance of the weighted problem: sigma_px^2 (J_w^T J_w)^-1
     col = np.linalg.norm(jw, axis=0)
@@ -437,7 +469,7 @@ def solve_camera(
     rms = math.sqrt(float(np.mean(residuals**2)))
     note = (
         f"{n_pts} positions, {len(obs)} observations, {jw.shape[1]} parameters ({dof} degrees of freedom); "
-        f"constrained Gauss-Newton from the nearest rotation of the least-squares rows, which were "
+        f"constrained least squares from the nearest rotation of the least-squares rows, which were "
         f"{orthogonality:.3f} deg from perpendicular; point sigma {sig_px:.3g} px ({how_px})"
     )
     if focus:

@@ -40,11 +40,17 @@ F64 = NDArray[np.float64]
 Pixels = NDArray[np.integer[Any] | np.floating[Any]]
 FocusMeasure = Literal["tenengrad", "normalized_variance", "laplacian_variance", "brenner"]
 _BRENNER_X = np.array([[-1.0, 0.0, 1.0]], dtype=np.float32)
-MODELS = ("edge-model", "even-model")
+MODELS = ("edge-model", "plateau-model", "even-model")
 """The peak fits whose 1-sigma a search trusts (``peak_fit``); the others are fallbacks."""
 EVEN_PREFERRED = 0.8
 """The even model replaces the edge model only when it fits the peak's top this much closer
 (both have four parameters): where the edge model holds, its tails carry more information."""
+PLATEAU_CONFIDENCE = 0.99
+"""The plateau model (one parameter more) replaces the edge model only when an F-test at this
+level says the better fit is not chance: with few degrees of freedom a fifth parameter fits noise."""
+RISE_NOISE = 0.03
+"""Beside the best frame, a frame at most 3 % above a lower one nearer the peak is still on the
+peak's slope (noise on a flat top); a larger rise is the foot of another peak."""
 FLAT_RISE = 0.15
 """A curve whose best frame is less than 15 % above its worst has no peak worth trusting."""
 
@@ -171,6 +177,20 @@ class _ModelFit:
     sigma_z0: float
     rms: float  # relative RMS residual
     n: int  # samples fitted
+    p: float = 0.0  # half-width of the flat top (the plateau variant of the edge model; 0: none)
+
+    @property
+    def reach(self) -> float:
+        """Half-width of the top plus a slope's width: where the position information is."""
+        return self.p + self.w
+
+    def values(self, z: F64) -> F64:
+        """The (edge or plateau) model at ``z``."""
+        u = np.abs(z - self.z0)
+        if self.p > 0:
+            u = np.sqrt(u * u + self.p * self.p) - self.p
+        out: F64 = self.a / np.sqrt(1.0 + (u / self.w) ** 2) + self.b
+        return out
 
 
 def _linear_ab(z: F64, t: F64, z0: F64, w: F64) -> tuple[F64, F64, F64]:
@@ -186,49 +206,79 @@ def _linear_ab(z: F64, t: F64, z0: F64, w: F64) -> tuple[F64, F64, F64]:
     return a, b, a[:, None] * g + b[:, None] * one[None, :] - 1.0
 
 
-def _fit_edge_model(z: F64, t: F64, lo: float, hi: float, w_max: float) -> _ModelFit | None:
+def _fit_edge_model(
+    z: F64, t: F64, lo: float, hi: float, w_max: float, plateau: _ModelFit | None = None
+) -> _ModelFit | None:
     """Least-squares ``(z0, w, A, B)`` of the model with ``z0`` in ``[lo, hi]``: a grid over
     ``(z0, log w)`` (the model is linear in ``A, B``, solved exactly at each node), then
-    Gauss-Newton on all four. ``None`` if there is no fit with ``A > 0``."""
-    if len(z) < 5:
+    ``scipy.optimize.least_squares`` on all four. ``None`` if there is no fit with ``A > 0``.
+
+    With ``plateau`` (an edge-model fit to start from), the model of a flat top: the blur grows
+    only slowly within ``+-p`` of focus, ``|u|`` replaced by ``sqrt(u^2 + p^2) - p`` (the edge
+    model when ``p = 0``), five parameters; its ``w`` is then ``p + w``, the half-width of the
+    top and a slope, where the search places its next frames."""
+    from scipy.optimize import least_squares
+
+    if len(z) < (6 if plateau else 5) or not hi > lo:
         return None
     spacing = float(np.min(np.diff(np.unique(z)))) if len(np.unique(z)) > 1 else 1.0
     w_min = max(spacing / 20, 1e-6)
-    grid_z, grid_w = np.meshgrid(np.linspace(lo, hi, 81), np.geomspace(w_min, w_max, 24), indexing="ij")
-    zz, ww = grid_z.ravel(), grid_w.ravel()
-    a, b, r = _linear_ab(z, t, zz, ww)
-    cost = np.where(np.isfinite(a) & (a > 0), np.sum(r * r, axis=1), np.inf)
-    k = int(np.argmin(cost))
-    if not math.isfinite(float(cost[k])):
-        return None
-    p = np.array([zz[k], math.log(ww[k]), a[k], b[k]])
+    if plateau is None:
+        grid_z, grid_w = np.meshgrid(np.linspace(lo, hi, 81), np.geomspace(w_min, w_max, 24), indexing="ij")
+        zz, ww = grid_z.ravel(), grid_w.ravel()
+        a, b, r = _linear_ab(z, t, zz, ww)
+        cost = np.where(np.isfinite(a) & (a > 0), np.sum(r * r, axis=1), np.inf)
+        k = int(np.argmin(cost))
+        if not math.isfinite(float(cost[k])):
+            return None
+        starts = [np.array([zz[k], math.log(ww[k]), a[k], b[k]])]
+    else:  # from the edge model, with tops of a few widths (the cost has a local minimum at p = 0)
+        w0 = min(max(plateau.w, w_min), w_max)
+        starts = [
+            np.array([plateau.z0, math.log(w0), plateau.a, plateau.b, math.log(f * w0)]) for f in (0.5, 2, 5)
+        ]
+    p_max = max(float(np.ptp(z)), 1e-6)
 
-    def residuals(q: F64) -> tuple[F64, F64]:
-        x = (z - q[0]) / math.exp(q[1])
-        f = 1.0 / np.sqrt(1.0 + x * x)
-        df = x * f**3  # df/dz0 = x f^3 / w and df/dlog(w) = x^2 f^3
-        jac = (
-            np.column_stack([q[2] * df / math.exp(q[1]), q[2] * x * x * f**3, f, np.ones_like(f)])
-            / t[:, None]
-        )
-        return (q[2] * f + q[3]) / t - 1.0, jac
+    def residuals(q: F64) -> F64:
+        u = z - q[0]
+        if len(q) == 5:
+            pw = math.exp(q[4])
+            u = np.sqrt(u * u + pw * pw) - pw
+        out: F64 = (q[2] / np.sqrt(1.0 + (u / math.exp(q[1])) ** 2) + q[3]) / t - 1.0
+        return out
 
-    res, jac = residuals(p)
-    for _ in range(30):
-        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
-        for _ in range(12):  # Gauss-Newton with step halving: downhill and inside the bounds
-            trial = p + step
-            if lo <= trial[0] <= hi and trial[2] > 0 and math.log(w_min) <= trial[1] <= math.log(w_max):
-                res_t, jac_t = residuals(trial)
-                if float(res_t @ res_t) <= float(res @ res):
-                    break
-            step = step / 2
+    def jacobian(q: F64) -> F64:
+        d = z - q[0]
+        w = math.exp(q[1])
+        if len(q) == 5:
+            pw = math.exp(q[4])
+            root = np.sqrt(d * d + pw * pw)
+            u, du_dz0, du_dlogp = root - pw, -d / root, pw * (pw / root - 1.0)
         else:
-            break
-        p, res, jac = trial, res_t, jac_t
-        if abs(step[0]) < 1e-9 * (1 + abs(p[0])) and abs(step[1]) < 1e-9:
-            break
-    dof = len(z) - 4
+            u, du_dz0, du_dlogp = d, -np.ones_like(d), np.zeros_like(d)
+        f = 1.0 / np.sqrt(1.0 + (u / w) ** 2)
+        df_du = -(u / (w * w)) * f**3
+        cols = [q[2] * df_du * du_dz0, q[2] * (u / w) ** 2 * f**3, f, np.ones_like(f)]
+        if len(q) == 5:
+            cols.append(q[2] * df_du * du_dlogp)
+        out: F64 = np.column_stack(cols) / t[:, None]
+        return out
+
+    lower = [lo, math.log(w_min), 0.0, -np.inf] + ([math.log(1e-3 * w_min)] if plateau else [])
+    upper = [hi, math.log(w_max), np.inf, np.inf] + ([math.log(p_max)] if plateau else [])
+    lb, ub = np.array(lower), np.array(upper)
+    inset = 1e-9 * np.where(np.isfinite(ub - lb), ub - lb, 1.0)  # least_squares starts strictly inside
+    best = None
+    for q0 in starts:
+        sol = least_squares(
+            residuals, np.clip(q0, lb + inset, ub - inset), jac=jacobian, bounds=(lb, ub), x_scale="jac"
+        )
+        if best is None or sol.cost < best.cost:
+            best = sol
+    if best is None or not best.x[2] > 0:
+        return None
+    q, res, jac = best.x, best.fun, best.jac
+    dof = len(z) - len(q)
     s2 = float(res @ res) / dof if dof > 0 else math.inf
     try:
         cov = np.linalg.inv(jac.T @ jac)
@@ -236,7 +286,21 @@ def _fit_edge_model(z: F64, t: F64, lo: float, hi: float, w_max: float) -> _Mode
     except np.linalg.LinAlgError:
         sigma = math.inf
     rms = math.sqrt(float(res @ res) / len(z))
-    return _ModelFit(float(p[0]), math.exp(float(p[1])), float(p[2]), float(p[3]), sigma, rms, len(z))
+    p = math.exp(float(q[4])) if len(q) == 5 else 0.0
+    return _ModelFit(float(q[0]), math.exp(float(q[1])), float(q[2]), float(q[3]), sigma, rms, len(z), p)
+
+
+def _plateau_preferred(edge: _ModelFit, flat: _ModelFit) -> bool:
+    """Whether the plateau fit explains the same samples significantly better (an F-test for its
+    one extra parameter at :data:`PLATEAU_CONFIDENCE`)."""
+    from scipy.special import fdtri  # the F distribution's quantile
+
+    dof = flat.n - 5
+    rss_edge, rss_flat = edge.n * edge.rms**2, flat.n * flat.rms**2
+    if dof < 1 or not rss_flat < rss_edge:
+        return False
+    statistic = (rss_edge - rss_flat) / max(rss_flat / dof, 1e-300)
+    return bool(statistic > fdtri(1, dof, PLATEAU_CONFIDENCE))
 
 
 def _fit_even_model(z: F64, t: F64, lo: float, hi: float) -> _ModelFit | None:
@@ -313,12 +377,15 @@ def _peak(samples: Sequence[FocusSample], final: bool = False) -> tuple[float, s
     # only the peak between the best sample's neighbours counts: a second, weaker peak elsewhere
     # in the range must not pull the fit, so the model sees the samples of this peak's slopes,
     # from the best one down to where the curve turns up again (or the end of the scan)
-    left = i
-    while left > 0 and t[left - 1] <= t[left]:
+    # (a rise of less than RISE_NOISE is noise on a flat top, not another peak)
+    left, low = i, t[i]
+    while left > 0 and t[left - 1] <= min(low * (1 + RISE_NOISE), t[i]):
         left -= 1
-    right = i
-    while right < len(z) - 1 and t[right + 1] <= t[right]:
+        low = min(low, t[left])
+    right, low = i, t[i]
+    while right < len(z) - 1 and t[right + 1] <= min(low * (1 + RISE_NOISE), t[i]):
         right += 1
+        low = min(low, t[right])
     zs, ts = z[left : right + 1], t[left : right + 1]
     # the peak lies between the best sample's neighbours; when frames are dense about it, noise
     # may make a neighbour the best, and the final estimate may look one frame further out
@@ -330,21 +397,28 @@ def _peak(samples: Sequence[FocusSample], final: bool = False) -> tuple[float, s
         # curve's departure from the model shows most: refit on the samples within 8 w if enough
         near = np.abs(zs - fit.z0) < 8 * fit.w
         if 6 <= np.count_nonzero(near) < len(zs):
-            fit = _fit_edge_model(zs[near], ts[near], zlo, zhi, w_max=float(zs[-1] - zs[0]))
-    # A point-spread family of another shape (a core with a halo, a flat top across the depth
-    # of field) does not follow the edge model: a symmetric even model of the peak's upper part
-    # then fits better. Whichever fits the samples more closely places the peak.
-    edge_ok = fit is not None and zlo < fit.z0 < zhi
-    # a flat top puts the best sample anywhere on it: the even model may place the peak up to
+            zs, ts = zs[near], ts[near]
+            fit = _fit_edge_model(zs, ts, zlo, zhi, w_max=float(zs[-1] - zs[0]))
+    # a flat top puts the best sample anywhere on it: a model of one may place the peak up to
     # two frames from it (and no farther: the top has a frame on each side by then)
     elo, ehi = float(z[max(i - 2, 0)]), float(z[min(i + 2, len(z) - 1)])
+    if fit is not None:
+        # Optics whose blur grows slowly across the depth of field (a flat top) misfit the edge
+        # model on both sides of the peak alike, and that misfit inflates its 1-sigma: the
+        # plateau variant takes the place of the edge model where it fits clearly better.
+        flat = _fit_edge_model(zs, ts, elo, ehi, w_max=float(zs[-1] - zs[0]), plateau=fit)
+        if flat is not None and elo < flat.z0 < ehi and _plateau_preferred(fit, flat):
+            return flat.z0, "plateau-model", flat
+    # A point-spread family of another shape (a core with a halo) does not follow the edge
+    # model: a symmetric even model of the peak's upper part then fits better. Whichever fits
+    # the samples more closely places the peak.
+    edge_ok = fit is not None and zlo < fit.z0 < zhi
     even = _fit_even_model(z, t, elo, ehi)
     if even is not None and elo < even.z0 < ehi:
         upper = t >= t.min() + 0.4 * (t.max() - t.min())  # the samples the even model fitted
         edge_rms = math.inf
         if fit is not None:
-            f = 1.0 / np.sqrt(1.0 + ((z[upper] - fit.z0) / fit.w) ** 2)
-            edge_rms = math.sqrt(float(np.mean(((fit.a * f + fit.b) / t[upper] - 1.0) ** 2)))
+            edge_rms = math.sqrt(float(np.mean((fit.values(z[upper]) / t[upper] - 1.0) ** 2)))
         if not edge_ok or even.rms < EVEN_PREFERRED * edge_rms:
             return even.z0, "even-model", even
     if fit is not None and edge_ok:
@@ -428,10 +502,10 @@ def search_focus(
             # trust the sigma only with 3 degrees of freedom and frames on both slopes of the
             # peak: tails alone fit the model closely yet place z0 by its shape, not by data
             dz = np.array([s.position_um for s in samples]) - best
-            near = np.abs(dz) < 2 * fit.w
+            near = np.abs(dz) < 2 * fit.reach
             if np.any(near & (dz < 0)) and np.any(near & (dz > 0)):
                 break
-        w = fit.w if fit is not None else spacing / 4
+        w = fit.reach if fit is not None else spacing / 4
         step = min(max(w, 2 * tolerance_um), spacing / 2)
         z_all = np.array([s.position_um for s in samples])
         # the slopes on both sides of the estimate first (they carry the position), then its top;

@@ -251,7 +251,10 @@ def fit_line_profiles(s: F64, profiles: F64, s_start: F64, iterations: int = 6, 
     steps by ``e`` across it (the hole's wall and opening change the brightness exactly at
     the rim) and tilts by ``g``. The step and tilt are what bias the darkest point towards the
     darker side; fitting them keeps ``s0`` on the line. Gauss-Newton with the analytic
-    Jacobian, all profiles at once; ``nan`` where the fit fails."""
+    Jacobian, all profiles at once (a batch of small problems: one solver call per profile
+    would cost more than the fits); ``nan`` where the fit fails."""
+    from scipy.special import erf
+
     k = len(profiles)
     ds = float(s[1] - s[0])
     centre = np.clip(np.rint((s_start - s[0]) / ds).astype(int), half_width, len(s) - 1 - half_width)
@@ -264,7 +267,7 @@ def fit_line_profiles(s: F64, profiles: F64, s_start: F64, iterations: int = 6, 
         a, e, c, s0, w, g = (p[:, j : j + 1] for j in range(6))
         x = (sw - s0) / w
         lin = np.exp(-0.5 * x * x)
-        step = 0.5 * (1 + _erf(x / math.sqrt(2)))
+        step = 0.5 * (1 + erf(x / math.sqrt(2)))
         up, down = 1 + e * step, 1 - c * lin
         r = y - (a * up * down + g * x)
         d_dx = a * e * lin / math.sqrt(2 * math.pi) * down + a * up * c * x * lin + g
@@ -281,15 +284,6 @@ def fit_line_profiles(s: F64, profiles: F64, s_start: F64, iterations: int = 6, 
         p[:, 4] = np.clip(p[:, 4], 0.15, 2.0)
     ok = (p[:, 2] > 0.02) & (np.abs(p[:, 3] - s_start) < 1.0) & (p[:, 4] < 1.9)
     return np.where(ok, p[:, 3], math.nan)
-
-
-def _erf(x: F64) -> F64:
-    """Error function (Abramowitz-Stegun 7.1.26, absolute error < 1.5e-7)."""
-    t = 1.0 / (1.0 + 0.3275911 * np.abs(x))
-    y = 1.0 - (
-        ((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t + 0.254829592
-    ) * t * np.exp(-x * x)
-    return np.asarray(np.sign(x) * y, dtype=float)
 
 
 def _candidates(

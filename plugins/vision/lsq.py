@@ -52,43 +52,47 @@ def levenberg_marquardt(
 ) -> tuple[F64, int]:
     """Minimise ``sum(r(x)^2)``; ``fun(x)`` returns ``(r, J)`` or ``None`` for invalid ``x``.
 
-    Marquardt's scaling ``(J^T J + lam diag(J^T J)) dx = -J^T r``, with a floor on the diagonal
-    so a parameter the data do not constrain (an ellipse's angle near a circle) cannot blow up.
-    Converged when an accepted step, or a rejected one (nothing left to gain within rounding),
-    is below ``xtol (|x| + xtol)``. Raises FitError if it does not converge."""
-    x = x0.copy()
-    first = fun(x)
+    scipy's trust-region reflective least squares ("trf"): its trust region does the work of the
+    Levenberg-Marquardt damping, scaled by the columns of ``J`` as Marquardt's was
+    (``x_scale="jac"``). "trf" rather than MINPACK's "lm" because it takes a non-finite residual
+    as a failed step and retries a shorter one: an invalid ``x`` (an ellipse with an axis <= 0)
+    is handed to it as infinite residuals and never accepted. Only the step test stops it, as
+    before: converged when a step, taken or refused (nothing left to gain within rounding), is
+    shorter than ``xtol (|x| + xtol)``; the parameters are of unit scale (the points are
+    normalised), so this is relative to 1. Returns ``x`` and the number of linearisations (one
+    at the start, one per step taken); FitError if ``max_iter`` evaluations of ``r`` do not
+    converge (an arc too short for an ellipse drifts towards an open curve)."""
+    from scipy.optimize import least_squares
+
+    first = fun(x0)
     if first is None:
         raise FitError("geometric fit: the starting point is invalid")
-    r, jac = first
-    cost = float(r @ r)
-    lam = 1e-3
-    for it in range(1, max_iter + 1):
-        jtj, g = jac.T @ jac, jac.T @ r
-        diag = np.maximum(np.diag(jtj), 1e-12 * max(float(np.max(np.diag(jtj))), 1e-300))
-        while True:
-            try:
-                dx = np.linalg.solve(jtj + lam * np.diag(diag), -g)
-            except np.linalg.LinAlgError:
-                dx = np.full_like(x, np.nan)
-            # the parameters are of unit scale (the points are normalised): a step below xtol
-            # relative to max(|x|, 1) is as good as none; relative to |x| alone, a parameter at
-            # zero (an angle, a centre) would never let the iteration stop
-            small = bool(np.all(np.abs(dx) <= xtol * (np.abs(x) + 1.0)))
-            trial = fun(x + dx) if np.all(np.isfinite(dx)) else None
-            if trial is not None and float(trial[0] @ trial[0]) <= cost:
-                x, (r, jac) = x + dx, trial
-                cost = float(r @ r)
-                lam = max(lam / 3.0, 1e-12)
-                if small:
-                    return x, it
-                break
-            if small:
-                return x, it
-            lam *= 4.0
-            if lam > 1e20:
-                raise FitError(f"geometric fit did not converge: no downhill step after {it} iterations")
-    raise FitError(f"geometric fit did not converge in {max_iter} iterations")
+    m = len(first[0])
+    # least_squares asks for r and J separately, J where it has just evaluated r: keep the last
+    last: list[tuple[F64, F64, F64]] = [(x0.copy(), *first)]
+
+    def evaluate(x: F64) -> tuple[F64, F64, F64]:
+        if not np.array_equal(x, last[0][0]):
+            out = fun(x)
+            r, jac = (np.full(m, np.inf), np.zeros((m, len(x)))) if out is None else out
+            last[0] = (x.copy(), r, jac)
+        return last[0]
+
+    sol = least_squares(
+        lambda x: evaluate(x)[1],
+        x0,
+        jac=lambda x: evaluate(x)[2],
+        method="trf",
+        x_scale="jac",
+        ftol=None,
+        gtol=None,
+        xtol=xtol,
+        max_nfev=max_iter,
+    )
+    if sol.status <= 0:
+        raise FitError(f"geometric fit did not converge in {max_iter} evaluations")
+    x: F64 = sol.x
+    return x, int(sol.njev)
 
 
 def sigma2(res: F64, n_params: int) -> float:

@@ -26,7 +26,7 @@ outliers dropped). (3) The integrated darkness over ``+-(R_o + 3.5)`` um fitted 
 (4) The whole patch fitted with the model above by variable projection in the Fourier domain across
 the axis: each row's DFT is ``Phi((a - a0)/sigma(a)) exp(-2 pi^2 sigma(a)^2 xi^2) D0^(xi)`` with
 ``D0^(xi)`` free per frequency (solved in closed form for each trial of the nonlinear parameters), and
-``a0`` and the three coefficients of ``sigma(a)^2`` are fitted by Gauss-Newton; frequencies above
+``a0`` and the three coefficients of ``sigma(a)^2`` are fitted by nonlinear least squares; frequencies above
 ``min(0.5 / sigma, 0.4 / k)`` carry no signal and are left out; at ``xi = 0`` a constant darkness offset
 is fitted too. Nothing about the cross-section is assumed but its constancy along the axis and a
 Gaussian blur; with the blur the same over the fitted rows, the transfer function's shape cancels.
@@ -143,7 +143,10 @@ def _pair(a: F64) -> tuple[float, float]:
 
 
 def _ncdf(x: F64) -> F64:
-    out: F64 = 0.5 * (1.0 + np.array([math.erf(v) for v in (x / math.sqrt(2.0)).ravel()]).reshape(x.shape))
+    """The standard normal CDF, elementwise (the fits' residuals call it on every trial)."""
+    from scipy.special import erf
+
+    out: F64 = 0.5 * (1.0 + erf(x / math.sqrt(2.0)))
     return out
 
 
@@ -198,25 +201,41 @@ class _Step:
     s1: float
 
 
-def _gauss_newton(
-    res: Callable[[F64], F64], q0: F64, eps: F64, limit: F64, iters: int = 30
+def _least_squares(
+    res: Callable[[F64], F64], q0: F64, eps: F64, evaluations: int = 30
 ) -> tuple[F64, F64, F64, bool]:
-    """Least squares by Gauss-Newton with forward-difference Jacobians (steps ``eps``) and steps clipped
-    to ``limit``; returns the parameters, the residuals, the Jacobian there and whether the steps fell
-    below ``eps / 10``."""
-    q = q0.astype(np.float64).copy()
-    done = False
-    for _ in range(iters):
+    """Least squares by scipy's trust-region reflective solver, its region scaled by the Jacobian's
+    columns (the parameters mix um, um^2 and darkness). The Jacobian is by forward differences of
+    fixed steps ``eps`` (the residuals are closed-form solves, too involved to differentiate by hand),
+    not scipy's steps relative to ``|q|``, which degenerate for a parameter near zero (the step's
+    position, the blur's slope) and have changed between scipy releases. Returns the parameters, the
+    residuals, the Jacobian there and whether the step test (``xtol``) was met within
+    ``evaluations`` evaluations of ``res`` (the finite differences not counted)."""
+    from scipy.optimize import least_squares
+
+    last: list[tuple[F64, F64]] = []  # least_squares linearises where it has just evaluated
+
+    def residuals(q: F64) -> F64:
         r = res(q)
-        jac = np.column_stack([(res(q + e) - r) / e[i] for i, e in enumerate(np.diag(eps))])
-        step = np.clip(np.linalg.lstsq(jac, -r, rcond=None)[0], -limit, limit)
-        q = q + step
-        if bool(np.all(np.abs(step) < 0.1 * eps)):
-            done = True
-            break
-    r = res(q)
-    jac = np.column_stack([(res(q + e) - r) / e[i] for i, e in enumerate(np.diag(eps))])
-    return q, r, jac, done
+        last[:] = [(q.copy(), r)]
+        return r
+
+    def jacobian(q: F64) -> F64:
+        r = last[0][1] if last and np.array_equal(last[0][0], q) else res(q)
+        return np.column_stack([(res(q + e) - r) / h for e, h in zip(np.diag(eps), eps, strict=True)])
+
+    sol = least_squares(
+        residuals,
+        q0.astype(np.float64),
+        jac=jacobian,
+        method="trf",
+        x_scale="jac",
+        xtol=1e-8,
+        ftol=None,
+        gtol=None,
+        max_nfev=evaluations,
+    )
+    return sol.x, sol.fun, sol.jac, bool(sol.status > 0)
 
 
 class _Patch:
@@ -307,7 +326,7 @@ class _Patch:
         top = float(np.median(m[a > 2.0]))
         q0 = np.array([top, 0.0, 0.5, float(np.median(m[a < -_AHEAD_BG_UM])), 0.0])
         eps = np.array([1e-5, 1e-5, 1e-5, 1e-5, 1e-6])
-        q, _, _, done = _gauss_newton(res, q0, eps, np.array([1.0, 0.5, 0.2, 1.0, 0.05]))
+        q, _, _, done = _least_squares(res, q0, eps)
         step = _Step(float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(q[4]))
         contrast = step.m0 / (2 * self.radius)
         if not done or not (-_BEHIND_UM < step.a0 < _AHEAD_UM) or not 0.02 < step.s < 3.0:
@@ -353,7 +372,7 @@ class _Patch:
 
         q0 = np.array([step.a0, step.s**2, 2 * step.s * step.s1, 0.0])
         eps = np.array([1e-5, 1e-6, 1e-6, 1e-6])
-        q, _, jac, done = _gauss_newton(res, q0, eps, np.array([0.2, 0.05, 0.05, 0.02]))
+        q, _, jac, done = _least_squares(res, q0, eps)
         if not done or abs(q[0] - step.a0) > 1.0 or q[1] <= 0:
             raise MeasurementError(
                 f"tip: the model fit of the band's end did not settle (step at {q[0]:.2f} um, from "

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -205,7 +206,13 @@ def coarse_axis(img: F32, geom: TubeGeometry, radius: float) -> tuple[F64, F64]:
 
 
 def _elongated_blob(
-    resp: F32, level: float, uc: F64, vc: F64, r_px: float, rc: float, biggest: list[float]
+    resp: NDArray[np.floating[Any]],
+    level: float,
+    uc: NDArray[np.floating[Any]],
+    vc: NDArray[np.floating[Any]],
+    r_px: float,
+    rc: float,
+    biggest: list[float],
 ) -> tuple[float, F64, F64] | None:
     """The strongest blob of ``resp >= level`` shaped like a band (at least 4 radii long, at most 4
     wide, 2.5 times longer than wide): ``(total response, centre px, unit direction px)``.

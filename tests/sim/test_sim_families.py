@@ -172,7 +172,16 @@ def test_every_family_renders_a_whole_default_frame() -> None:
 
 
 def test_the_default_is_the_gaussian_bit_for_bit() -> None:
-    explicit = World(BenchParams(optics={"psf": "gaussian", "dof_plateau_um": 0.0}))
+    """Every family's off switch given explicitly (the point spread here, the capillary, the
+    limb's ring and the fixed pattern of test_sim_families2) draws the default frames."""
+    explicit = World(
+        BenchParams(
+            optics={"psf": "gaussian", "dof_plateau_um": 0.0},
+            tube={"lumen_transmission": 0.92, "halo_contrast": 0.0, "inner_wall_contrast": 0.0},
+            sphere={"limb_halo_contrast": 0.0},
+            sensor={"prnu": 0.0, "dsnu": 0.0, "hot_pixels": 0},
+        )
+    )
     default = World(BenchParams())
     for cam, t in default.truth()["cameras"].items():
         for f in (t["focus_equator_um"], t["focus_hole_um"] - 2.0, t["focus_tube_tip_um"] + 20.0, 600.0):
