@@ -60,13 +60,16 @@ def _cap(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     return np.array([r * math.cos(phi), r * math.sin(phi), z])
 
 
-def scenes(n: int = 20, master_seed: int = 2026) -> list[Scene]:
-    """``n`` scenes: hole and tube within 15 deg of z, 3-10 deg apart."""
+def scenes(
+    n: int = 20, master_seed: int = 2026, misalignment_deg: tuple[float, float] = (3.0, 10.0)
+) -> list[Scene]:
+    """``n`` scenes: hole and tube within 15 deg of z, ``misalignment_deg`` (3-10) apart."""
     rng = np.random.default_rng(master_seed)
+    lo, hi = misalignment_deg
     out: list[Scene] = []
     while len(out) < n:
         hole, tube = _cap(rng, 15.0), _cap(rng, 15.0)
-        if 3.0 <= _angle(hole, tube) <= 10.0:
+        if lo <= _angle(hole, tube) <= hi:
             out.append(Scene(100 + len(out), tuple(hole.tolist()), tuple(tube.tolist())))  # type: ignore[arg-type]
     return out
 
@@ -87,6 +90,32 @@ def _run(recipe: Path, sets: list[str], logs: Path, plugins: Any) -> Any:
     ).run()
 
 
+class _RenderClock:
+    """Counts the simulated cameras' frames and the time spent rendering them, while in use: the
+    pipeline's own work is the rest of a run's wall time (the bench's, not a step's, knowledge)."""
+
+    def __enter__(self) -> _RenderClock:
+        from microalign.devices.sim.plugins import SimCamera
+
+        self.frames, self.seconds = 0, 0.0
+        self._cls, self._grab = SimCamera, SimCamera.grab
+        clock, grab = self, SimCamera.grab
+
+        def timed(camera: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return grab(camera)
+            finally:
+                clock.seconds += time.perf_counter() - t0
+                clock.frames += 1
+
+        SimCamera.grab = timed  # type: ignore[method-assign]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._cls.grab = self._grab  # type: ignore[method-assign]
+
+
 def run_scene(
     scene: Scene, logs: Path, plugins: Any = None, extra_sets: tuple[str, ...] = ()
 ) -> dict[str, Any]:
@@ -94,11 +123,18 @@ def run_scene(
     ``extra_sets`` are further ``--set`` overrides (an image family's)."""
     from microalign.engine.plugins import load_plugins
 
-    t0 = time.perf_counter()
-    result = _run(RECIPE, [*scene.sets(), *extra_sets], logs, plugins or load_plugins())
-    elapsed = time.perf_counter() - t0
+    with _RenderClock() as render:
+        t0 = time.perf_counter()
+        result = _run(RECIPE, [*scene.sets(), *extra_sets], logs, plugins or load_plugins())
+        elapsed = time.perf_counter() - t0
     summary = result.summary
-    out: dict[str, Any] = {"scene": scene, "status": result.status, "seconds": elapsed}
+    out: dict[str, Any] = {
+        "scene": scene,
+        "status": result.status,
+        "seconds": elapsed,
+        "frames": render.frames,
+        "compute_ms_per_frame": 1e3 * (elapsed - render.seconds) / max(render.frames, 1),
+    }
     if result.status != "succeeded":
         out["error"] = summary.get("error")
         return out
@@ -150,6 +186,9 @@ def bench_pipeline(n: int = 20) -> dict[str, Any]:
             "align_residual_true_max_seed": worst_res["scene"].seed,
             "align_iterations_max": max(r["iterations"] for r in ok),
             "align_run_s_median": round(float(np.median([r["seconds"] for r in ok])), 3),
+            "frames_per_alignment_max": max(r["frames"] for r in ok),
+            "frames_per_alignment_median": float(np.median([r["frames"] for r in ok])),
+            "compute_ms_per_frame": round(float(np.median([r["compute_ms_per_frame"] for r in ok])), 2),
         }
     )
     return figures
@@ -164,8 +203,19 @@ FAMILIES: dict[str, tuple[str, ...]] = {
         "devices.bench.with.tube.lumen_transmission=1.0",
         "devices.bench.with.tube.wall_transmission=0.4",
     ),
+    "glass_capillary_halo": (
+        # thick glass dark only at its outer surface, a thin inner wall line, a lumen brighter
+        # than the background (refraction) and a bright halo outside each wall
+        "devices.bench.with.tube={wall_thickness_um: 2.4, wall_edge_width_um: 0.9, "
+        "wall_glass_transmission: 1.0, lumen_transmission: 1.15, halo_contrast: 0.35, "
+        "inner_wall_contrast: 0.7, inner_wall_width_um: 0.5}",
+    ),
+    "limb_halo": ("devices.bench.with.sphere={limb_halo_contrast: 0.3, limb_halo_width_um: 2.5}",),
     "deep_cluttered_sensor": (
         "devices.bench.with.sensor={bit_depth: 12, vignetting: 0.25, dust_specks: 40, gradient: [0.15, -0.12]}",
+    ),
+    "fixed_pattern": (
+        "devices.bench.with.sensor={bit_depth: 16, prnu: 0.01, dsnu: 0.003, hot_pixels: 200, dust_specks: 10}",
     ),
     "large_sensor": (
         "devices.bench.with.cameras={L: {image_size_px: [2048, 1536]}, R: {image_size_px: [2048, 1536]}}",
@@ -176,6 +226,8 @@ FAMILIES: dict[str, tuple[str, ...]] = {
         "devices.bench.with.optics.dof_plateau_um=4",
     ),
 }
+FAMILY_MISALIGNMENT_DEG = (3.0, 15.0)
+"""The families' scenes: hole and tube up to 15 deg apart at the start (the default bench's 10)."""
 
 
 def bench_families(n: int = 20) -> dict[str, Any]:
@@ -194,7 +246,8 @@ def bench_families(n: int = 20) -> dict[str, Any]:
         except RecipeError as exc:  # this simulator has no such parameter
             print(f"  family {name}: skipped ({exc.problems[0].message})", file=sys.stderr, flush=True)
             continue
-        results = [run_scene(scene, logs, plugins, sets) for scene in scenes(n, master_seed=2027)]
+        family_scenes = scenes(n, master_seed=2027, misalignment_deg=FAMILY_MISALIGNMENT_DEG)
+        results = [run_scene(scene, logs, plugins, sets) for scene in family_scenes]
         ok = [r for r in results if r["status"] == "succeeded"]
         for r in results:
             if r["status"] != "succeeded":
@@ -210,6 +263,7 @@ def bench_families(n: int = 20) -> dict[str, Any]:
                 max(r["residual_true_deg"] for r in ok), 5
             )
             figures[f"family_{name}_iterations_max"] = max(r["iterations"] for r in ok)
+            figures[f"family_{name}_frames_max"] = max(r["frames"] for r in ok)
         print(
             f"  family {name}: {len(ok)}/{n} measured"
             + (f", pose error mean {np.mean(pose):.4f} max {np.max(pose):.4f} deg" if ok else ""),

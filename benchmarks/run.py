@@ -140,6 +140,8 @@ TARGETS = {
     "align_residual_true_deg": ("<=", 0.05),
     "align_iterations_max": ("<=", 3),
     "pipeline_failed_scenes": ("<=", 0),
+    "frames_per_alignment_max": ("<=", 70),
+    "compute_ms_per_frame": ("<=", 30.0),
     "dryrun_align_s": ("<=", 5.0),
     "calib_axis_error_deg": ("<=", 0.02),
     "calib_scale_error_pct": ("<=", 0.05),
@@ -166,7 +168,7 @@ TARGETS = {
 
 def _family_target(key: str) -> tuple[str, float] | None:
     """Each image family is held to the same targets: pose error mean 0.02 and max 0.05 deg,
-    the true residual 0.05 deg within 3 iterations, no scene failed."""
+    the true residual 0.05 deg within 3 iterations and 70 frames, no scene failed."""
     if not key.startswith("family_"):
         return None
     for suffix, target in (
@@ -174,6 +176,7 @@ def _family_target(key: str) -> tuple[str, float] | None:
         ("_pose_error_max_deg", 0.05),
         ("_residual_true_max_deg", 0.05),
         ("_iterations_max", 3),
+        ("_frames_max", 70),
         ("_failed_scenes", 0),
     ):
         if key.endswith(suffix):
