@@ -32,11 +32,12 @@ def _erf(x: np.ndarray) -> np.ndarray:
 
 
 def capillary(
-    theta_deg: float, lumen_dark: float, wall_um: float, *, seed: int = 0
+    theta_deg: float, lumen_dark: float, wall_um: float, *, seed: int = 0, halo_dark: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(image, tip_um, direction)``: a tube entering at the top, tip at (320, 140) px, axis at
-    ``theta_deg`` from the u axis, sharp 60 um from the tip; darkness ``wall_dark`` in the walls
-    and ``lumen_dark`` (0: as bright as the background) between them."""
+    ``theta_deg`` from the u axis, sharp 60 um from the tip; darkness 0.55 in the walls,
+    ``lumen_dark`` (0: as bright as the background) between them and ``halo_dark`` in a band
+    1.5 um wide outside each wall (negative: brighter than the background)."""
     kx, ky = SCALE
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     th = math.radians(theta_deg)
@@ -52,6 +53,7 @@ def capillary(
 
     dark = 0.55 * (box(-R_UM, -R_UM + wall_um) + box(R_UM - wall_um, R_UM))
     dark += lumen_dark * box(-R_UM + wall_um, R_UM - wall_um)
+    dark += halo_dark * (box(-R_UM - 1.5, -R_UM) + box(R_UM, R_UM + 1.5))
     dark *= 0.5 * (1 + _erf(s / (math.sqrt(2) * np.maximum(sigma, 0.3))))
     img = 0.78 * (1 - dark) + np.random.default_rng(seed).normal(0, 0.01, dark.shape)
     return np.clip(img, 0, 1), tip, d_axis
@@ -77,6 +79,19 @@ def test_the_centreline_lies_between_both_walls_whatever_the_lumen(
     direction = np.array(found.direction_px) * np.array(SCALE)
     assert math.degrees(math.acos(min(1.0, direction @ d_axis / np.linalg.norm(direction)))) < 0.2
     assert found.tip_px is not None
+
+
+@pytest.mark.parametrize("theta_deg", [62.0, 97.0])
+def test_a_glass_capillary_that_focuses_light_is_found_by_its_edges(theta_deg: float) -> None:
+    """Thin dark walls (0.9 um), a lumen 15 % brighter than the background and a bright halo
+    outside each wall: a row's integrated darkness is negative, so the tube is no dark band, and
+    blurred it is a bright one. Its edges of either sign still give the axis."""
+    img, tip, d_axis = capillary(theta_deg, -0.15, 0.9, halo_dark=-0.35)
+    found = find_tube(img, scale_um_per_px=SCALE, outer_diameter_um=2 * R_UM)
+    assert abs(_offset_px(found.point_px, tip, d_axis)) < 0.05
+    assert found.width_um == pytest.approx(2 * R_UM, rel=0.03)
+    direction = np.array(found.direction_px) * np.array(SCALE)
+    assert math.degrees(math.acos(min(1.0, direction @ d_axis / np.linalg.norm(direction)))) < 0.2
 
 
 def test_a_band_of_another_width_is_refused_not_measured() -> None:

@@ -217,7 +217,7 @@ def test_no_tube_in_a_uniform_frame() -> None:
     rng = np.random.default_rng(0)
     img = np.clip(rng.normal(199.0, 2.5, (960, 1280)), 0, 255).astype(np.uint8)
     with pytest.raises(
-        MeasurementError, match=r"no tube found in the roi \(0, 0, 1280, 960\): no pair of dark walls"
+        MeasurementError, match=r"no tube found in the roi \(0, 0, 1280, 960\): no pair of walls"
     ):
         find_tube(img)
 

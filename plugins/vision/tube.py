@@ -172,29 +172,39 @@ def coarse_axis(img: F32, geom: TubeGeometry, radius: float) -> tuple[F64, F64]:
     ok = cv2.erode(valid, np.ones((2 * math.ceil(2 * sc) + 1,) * 2, np.uint8))
     gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3) * (ok / 8)
     gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3) * (ok / 8)
-    resp = np.zeros_like(smooth)
-    for th in np.arange(12) * math.pi / 12:
-        ex, ey = math.cos(th), math.sin(th)
-        g = (gx * ex + gy * ey).astype(np.float32)
-        ahead = cv2.warpAffine(g, np.array([[1, 0, -rc * ex], [0, 1, -rc * ey]]), (wc, hc))
-        behind = cv2.warpAffine(g, np.array([[1, 0, rc * ex], [0, 1, rc * ey]]), (wc, hc))
-        np.maximum(resp, np.sqrt(np.maximum(behind, 0) * np.maximum(-ahead, 0)), out=resp)
-    resp *= ok
-    peak = float(resp.max()) / (f * math.sqrt(geom.kx * geom.ky))  # darkness per um
-    if peak < 2e-3:
-        raise _no_tube(
-            geom, f"no pair of dark walls {2 * r_px:.0f} px apart (strongest {peak:.4f}/um, need 0.002)"
-        )
-    # The band is the strongest elongated blob at the highest level that shows one: a compact
-    # dark thing (a dust speck about the tube's size) answers a wall pair in every direction and
-    # may outshine a faint or blurred tube, which then appears only at a lower level.
-    floor = 2e-3 * f * math.sqrt(geom.kx * geom.ky)
+    per_um = f * math.sqrt(geom.kx * geom.ky)  # response units: darkness per um
     best: tuple[float, F64, F64] | None = None
     biggest = [0.0, 0.0]
-    for level in (max(fr * float(resp.max()), floor) for fr in (0.35, 0.15, 0.06)):
-        best = _elongated_blob(resp, level, uc, vc, r_px, rc, biggest)
+    strongest = 0.0
+    # Dark walls first (a rod, a capillary in ordinary light), then edges of either sign: a glass
+    # capillary whose lumen focuses light has dark outer edges with a bright lumen and halo, and
+    # smoothed to the coarse scale its walls may be brighter than the background.
+    for signed in (True, False):
+        resp = np.zeros_like(smooth)
+        for th in np.arange(12) * math.pi / 12:
+            ex, ey = math.cos(th), math.sin(th)
+            g = (gx * ex + gy * ey).astype(np.float32)
+            ahead = cv2.warpAffine(g, np.array([[1, 0, -rc * ex], [0, 1, -rc * ey]]), (wc, hc))
+            behind = cv2.warpAffine(g, np.array([[1, 0, rc * ex], [0, 1, rc * ey]]), (wc, hc))
+            pair = np.maximum(behind, 0) * np.maximum(-ahead, 0) if signed else np.abs(behind * ahead)
+            np.maximum(resp, np.sqrt(pair), out=resp)
+        resp *= ok
+        strongest = max(strongest, float(resp.max()) / per_um)
+        if float(resp.max()) / per_um < 2e-3:
+            continue
+        # The band is the strongest elongated blob at the highest level that shows one: a compact
+        # dark thing (a dust speck about the tube's size) answers a wall pair in every direction
+        # and may outshine a faint or blurred tube, which then appears only at a lower level.
+        for level in (max(fr * float(resp.max()), 2e-3 * per_um) for fr in (0.35, 0.15, 0.06)):
+            best = _elongated_blob(resp, level, uc, vc, r_px, rc, biggest)
+            if best is not None:
+                break
         if best is not None:
             break
+    if strongest < 2e-3:
+        raise _no_tube(
+            geom, f"no pair of walls {2 * r_px:.0f} px apart (strongest {strongest:.4f}/um, need 0.002)"
+        )
     if best is None:
         raise _no_tube(
             geom,
@@ -270,7 +280,22 @@ class TubeStrip:
         slope = ((right - left) / (xr - xl)).astype(np.float32)
         bg = left.astype(np.float32)[:, None] + slope[:, None] * (self.x - xl).astype(np.float32)[None, :]
         self.dark: F32 = (1.0 - vals / np.maximum(bg, np.float32(1e-6))).astype(np.float32)
-        self.mass = _smooth(self.dark.sum(axis=1).astype(np.float64) * self.h, self.valid, 2.0)
+        # How much tube each row holds. A rod, or a capillary whose lumen is about as bright as
+        # the background, is a dark band: its integrated darkness, unbiased by blur. A glass
+        # capillary whose lumen focuses light is darker than the background only at its walls
+        # and brighter between them (and blurred, a bright band): its contrast of either sign,
+        # the rms over the tube's width less that of the row's outer parts (noise and clutter).
+        signed = _smooth(self.dark.sum(axis=1).astype(np.float64) * self.h, self.valid, 2.0)
+        inner, outer = np.abs(self.x) <= 1.2 * radius, np.abs(self.x) >= 1.6 * radius
+        power = np.mean(self.dark[:, inner] ** 2, axis=1) - np.mean(self.dark[:, outer] ** 2, axis=1)
+        contrast = _smooth(np.sqrt(np.maximum(power, 0.0)) * 2.4 * radius, self.valid, 2.0)
+        typical = (
+            (float(np.quantile(signed[self.valid], 0.8)), float(np.quantile(contrast[self.valid], 0.8)))
+            if self.valid.any()
+            else (0.0, 0.0)
+        )
+        self.dark_band = typical[0] >= 0.5 * typical[1]
+        self.mass = signed if self.dark_band else contrast
         self.sharp = _template_sharpness(self.dark, self.valid, self.h, 5)
         self.c = np.full(len(self.s), np.nan)
         crisp = self.valid & (self.sharp >= 0.3 * self.sharp[self.valid].max(initial=0.0))
