@@ -10,7 +10,9 @@ kinds, limits and positions at the start) and optional ``calibration.yaml``. A r
 ``files.manipulator`` hold the position a step commands, and ``files.camera`` serves the
 recorded frame of its camera whose state is nearest to the devices' positions now. The
 distance to that state, per device (um or deg), is in the frame's ``meta`` (``replay_distance``):
-zero when a recipe re-executes exactly as recorded::
+zero when a recipe re-executes exactly as recorded. At the end of the run ``files.frames``
+reports, per camera, the largest distance served (``summary.json``'s ``device_reports``), with a
+warning when a focus stage's or manipulator's exceeds a quarter of the depth of field::
 
     devices:
       frames: {use: files.frames, with: {path: captured/}}
@@ -27,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from microalign.engine.context import DeviceContext
 from microalign.engine.errors import DeviceError, DeviceFault, LimitError, MicroalignError
@@ -39,6 +41,12 @@ __all__ = ["FrameEntry", "FrameSet", "read_frame_set", "replay_devices"]
 
 Range = tuple[float, float]
 _OPEN: Range = (-1e9, 1e9)
+_DOF_FRACTION = 0.25
+"""A frame served farther than this fraction of the depth of field from the focus asked is
+warned of: its sharpness is visibly not that of the plane asked. (On the simulated bench, a
+focus stack every 2 um serves frames up to 1 um, 0.28 DOF, away, and the equator's focus search
+no longer converges; one every 1 um serves them up to 0.42 um, 0.12 DOF, away, and the hole is
+measured as on the bench itself.)"""
 
 
 class FrameSetError(MicroalignError):
@@ -148,12 +156,57 @@ class FrameSetParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     path: str = Field(description="The frame set's folder (relative to the recipe's folder).")
+    max_distance_um: float | None = Field(
+        None,
+        gt=0,
+        description="Refuse a grab whose nearest recorded frame is farther than this from a focus stage's or "
+        "manipulator's position held (um); default: serve it, its distance in the frame's meta.",
+    )
+    max_distance_deg: float | None = Field(
+        None,
+        gt=0,
+        description="Refuse a grab whose nearest recorded frame is farther than this from a platform's angles "
+        "held (deg); default: serve it.",
+    )
     max_distance: float | None = Field(
         None,
         gt=0,
-        description="Refuse a grab whose nearest recorded frame is farther than this from the positions "
-        "held, per device (um, or deg for a platform); default: serve it, its distance in the frame's meta.",
+        description="The older name: max_distance_um and max_distance_deg both, the same number in um and deg.",
     )
+    depth_of_field_um: float = Field(
+        3.5,
+        gt=0,
+        description="The optics' depth of field (um; the simulated bench's is 3.5): the run's end warns of a "
+        "camera served a frame more than a quarter of it from a focus stage's or manipulator's position held.",
+    )
+
+    @model_validator(mode="after")
+    def _one_name(self) -> FrameSetParams:
+        """One number for um and deg alike was the only bound before; given with the new names,
+        which one holds would be a guess."""
+        if self.max_distance is not None and (self.max_distance_um, self.max_distance_deg) != (None, None):
+            raise ValueError(
+                "give max_distance_um (and max_distance_deg), or the older max_distance, not both"
+            )
+        return self
+
+    def limit(self, unit: str) -> tuple[str, float] | None:
+        """The bound on a device of ``unit`` (um or deg), with the name it was given by."""
+        if self.max_distance is not None:
+            return "max_distance", self.max_distance
+        value = self.max_distance_deg if unit == "deg" else self.max_distance_um
+        return None if value is None else (f"max_distance_{unit}", value)
+
+
+@dataclass
+class _Largest:
+    """The farthest a camera was served from one device's position: where it was asked, the
+    frame served and where that frame was recorded."""
+
+    distance: float
+    asked: Any
+    recorded: Any
+    entry: FrameEntry
 
 
 @device("files.frames", params=FrameSetParams, simulated=True)
@@ -170,10 +223,14 @@ class FrameSet:
             raise DeviceError(ctx.name, "open", None, str(exc)) from None
         self.positions: dict[str, Any] = {}
         """What the files.* moving devices hold now, by their name in the set's states."""
-        self.max_distance = params.max_distance
-        self.largest_distance: dict[str, float] = {}
-        """Per camera, the largest per-device distance of a frame served so far."""
-        self._served: dict[str, int] = {}
+        self.units: dict[str, str] = {}
+        """The unit of each held position: um (focus stage, manipulator) or deg (platform)."""
+        self.params = params
+        self.largest: dict[str, dict[str, _Largest]] = {}
+        """Per camera and device, the farthest a frame was served from the position held."""
+        self.served: dict[str, int] = {}
+        """Frames served, per camera."""
+        self._last: dict[str, int] = {}
         self._checked: set[str] = set()
 
     def open(self) -> None:
@@ -184,6 +241,12 @@ class FrameSet:
 
     def close(self) -> None:
         """Nothing to release."""
+
+    def hold(self, key: str, position: Any, unit: str) -> None:
+        """A files.* moving device holds ``position`` under ``key``; its ``unit`` (um or deg)
+        decides which bound applies and whether the depth of field says how far is too far."""
+        self.positions[key] = position
+        self.units[key] = unit
 
     def cameras(self) -> list[str]:
         """The cameras that have frames in the set."""
@@ -229,23 +292,73 @@ class FrameSet:
             raise DeviceFault(
                 self._name, f"frame of {camera!r}", None, f"the set has no frames of it (cameras: {known})"
             )
-        last = self._served.get(camera, -1)
+        last = self._last.get(camera, -1)
         _, entry, parts = next((b for b in best if b[1].seq > last), best[0])
-        far = max(parts.items(), key=lambda kv: kv[1], default=None)
-        if far is not None and self.max_distance is not None and far[1] > self.max_distance:
-            held = self.positions[far[0]]
-            raise DeviceFault(
-                self._name,
-                f"frame of {camera!r}",
-                None,
-                f"no recorded frame near the positions held: the nearest ({entry.file.name}, frames.jsonl "
-                f"line {entry.line}) has {far[0]} at {entry.state[far[0]]}, {far[1]:.3g} away from {_show(held)} "
-                f"(max_distance {self.max_distance:g}); the set was not recorded where this recipe looks",
-            )
-        if far is not None:
-            self.largest_distance[camera] = max(self.largest_distance.get(camera, 0.0), far[1])
-        self._served[camera] = entry.seq
+        self._refuse_far(camera, entry, parts)
+        largest = self.largest.setdefault(camera, {})
+        for key, d in parts.items():
+            if key not in largest or d > largest[key].distance:
+                largest[key] = _Largest(d, self.positions[key], entry.state[key], entry)
+        self.served[camera] = self.served.get(camera, 0) + 1
+        self._last[camera] = entry.seq
         return entry, parts
+
+    def _refuse_far(self, camera: str, entry: FrameEntry, parts: Mapping[str, float]) -> None:
+        """``max_distance_um``/``_deg``: a frame farther than that from where a device is held
+        would be fitted as if it were taken there; refuse it, naming the camera, the position
+        asked, the nearest frame's file and where it was recorded."""
+        over: list[tuple[float, str, float, str, float]] = []
+        for key, d in parts.items():
+            bound = self.params.limit(self.units.get(key, "um"))
+            if bound is not None and d > bound[1]:
+                over.append((d / bound[1], key, d, *bound))
+        if not over:
+            return
+        _, key, d, name, value = max(over)
+        raise DeviceFault(
+            self._name,
+            f"frame of {camera!r}",
+            None,
+            f"no recorded frame near the positions held: the nearest ({entry.file.name}, frames.jsonl "
+            f"line {entry.line}) has {key} at {entry.state[key]}, {d:.3g} away from {_show(self.positions[key])} "
+            f"({name} {value:g}); the set was not recorded where this recipe looks",
+        )
+
+    def report(self) -> dict[str, Any]:
+        """For the run record, per camera: the frames served and, per device, the largest
+        distance between the position held and the state of the frame served (with where it was
+        asked, the frame and where that was recorded); a warning per camera and device in um
+        served farther than a quarter of the depth of field."""
+        dof = self.params.depth_of_field_um
+        cameras: dict[str, Any] = {}
+        warnings: list[str] = []
+        for camera in sorted(self.served):
+            largest: dict[str, Any] = {}
+            for key, far in sorted(self.largest.get(camera, {}).items()):
+                unit = self.units.get(key, "um")
+                largest[key] = {
+                    "distance": far.distance,
+                    "unit": unit,
+                    "asked": far.asked,
+                    "recorded": far.recorded,
+                    "file": far.entry.file.name,
+                    "line": far.entry.line,
+                }
+                if unit == "um" and far.distance > _DOF_FRACTION * dof:
+                    warnings.append(
+                        f"camera {camera!r} was served a frame {far.distance:.3g} um from where {key} was held: "
+                        f"{far.entry.file.name} (frames.jsonl line {far.entry.line}), recorded at "
+                        f"{_show(far.recorded)} um for {_show(far.asked)} um, more than a quarter of the depth of field "
+                        f"({dof:g} um); results from such frames are no finer than that (record the set more "
+                        "densely there, or refuse such frames with max_distance_um)"
+                    )
+            cameras[camera] = {"frames": self.served[camera], "largest_distance": largest}
+        return {
+            "folder": str(self.folder),
+            "depth_of_field_um": dof,
+            "cameras": cameras,
+            "warnings": warnings,
+        }
 
     def _check_states(self, camera: str) -> None:
         """A device whose recorded position varies between this camera's frames picks among them:
@@ -376,13 +489,13 @@ class FilesFocusStage(_FromSet):
     def __init__(self, params: _Member, ctx: DeviceContext) -> None:
         super().__init__(params, ctx)
         start = self.set.initial(self.key)
-        self.set.positions[self.key] = float(start) if isinstance(start, int | float) else 0.0
+        self.set.hold(self.key, float(start) if isinstance(start, int | float) else 0.0, "um")
 
     def move_to(self, position_um: float) -> None:
         """Hold ``position_um`` (checked against the recorded limits)."""
         lo, hi = self.limits_um()
         self._check(f"move_to({position_um!r})", [float(position_um)], [(lo, hi)])
-        self.set.positions[self.key] = float(position_um)
+        self.set.hold(self.key, float(position_um), "um")
 
     def position_um(self) -> float:
         """The position held."""
@@ -401,15 +514,15 @@ class FilesPlatform(_FromSet):
     def __init__(self, params: _Member, ctx: DeviceContext) -> None:
         super().__init__(params, ctx)
         start = self.set.initial(self.key)
-        self.set.positions[self.key] = (
-            list(start) if isinstance(start, list) and len(start) == 2 else [0.0, 0.0]
+        self.set.hold(
+            self.key, list(start) if isinstance(start, list) and len(start) == 2 else [0.0, 0.0], "deg"
         )
 
     def rotate_to(self, angles_deg: tuple[float, float]) -> None:
         """Hold ``angles_deg`` (checked against the recorded limits)."""
         values = [float(a) for a in angles_deg]
         self._check(f"rotate_to({tuple(values)!r})", values, list(self.limits_deg()))
-        self.set.positions[self.key] = values
+        self.set.hold(self.key, values, "deg")
 
     def angles_deg(self) -> tuple[float, float]:
         """The angles held."""
@@ -433,15 +546,15 @@ class FilesManipulator(_FromSet):
     def __init__(self, params: _Member, ctx: DeviceContext) -> None:
         super().__init__(params, ctx)
         start = self.set.initial(self.key)
-        self.set.positions[self.key] = (
-            list(start) if isinstance(start, list) and len(start) == 3 else [0.0] * 3
+        self.set.hold(
+            self.key, list(start) if isinstance(start, list) and len(start) == 3 else [0.0] * 3, "um"
         )
 
     def move_to(self, position_um: tuple[float, float, float]) -> None:
         """Hold ``position_um`` (checked against the recorded limits)."""
         values = [float(v) for v in position_um]
         self._check(f"move_to({tuple(values)!r})", values, list(self.limits_um()))
-        self.set.positions[self.key] = values
+        self.set.hold(self.key, values, "um")
 
     def move_by(self, delta_um: tuple[float, float, float]) -> None:
         """Hold the position moved by ``delta_um``."""
@@ -468,10 +581,22 @@ _TYPES = {
 }
 
 
+def _kind_of(value: Any) -> str | None:
+    """The kind of device a recorded position belongs to, from its shape: a number is a focus
+    stage's (um), ``[theta_x, theta_y]`` a platform's (deg), ``[x, y, z]`` a manipulator's (um)."""
+    if isinstance(value, int | float):
+        return "focus_stage"
+    if isinstance(value, list):
+        return {2: "platform", 3: "manipulator"}.get(len(value))
+    return None
+
+
 def replay_devices(frames_dir: Path) -> dict[str, dict[str, Any]]:
-    """The devices that replay a run's frames: each device of its ``devices.json`` as the
-    files.* device of its kind, plus the set itself (``replay_frames``)."""
-    _, devices = read_frame_set(frames_dir)
+    """The devices that replay a frame set: each device of its ``devices.json`` as the files.*
+    device of its kind, plus the set itself (``replay_frames``). A set made elsewhere may have no
+    ``devices.json``: its cameras are those of its frames, and each device of its states is the
+    files.* device its position's shape says (a number: a focus stage)."""
+    entries, devices = read_frame_set(frames_dir)
     out: dict[str, dict[str, Any]] = {
         "replay_frames": {"use": "files.frames", "with": {"path": str(frames_dir)}}
     }
@@ -479,6 +604,12 @@ def replay_devices(frames_dir: Path) -> dict[str, dict[str, Any]]:
         kind = described.get("kind") if isinstance(described, dict) else None
         if kind in _TYPES:
             out[name] = {"use": _TYPES[kind]}
+    for entry in entries:
+        out.setdefault(entry.camera, {"use": _TYPES["camera"]})
+        for name, value in entry.state.items():
+            kind = _kind_of(value)
+            if kind is not None:
+                out.setdefault(name, {"use": _TYPES[kind]})
     return out
 
 
@@ -499,9 +630,10 @@ def microalign_register_devices(register: Callable[[Any], None]) -> None:
 
 
 if TYPE_CHECKING:  # mypy proves the devices satisfy their Protocols structurally
-    from microalign.engine.protocols import Camera, FocusStage, Manipulator, Platform
+    from microalign.engine.protocols import Camera, FocusStage, Manipulator, Platform, Reports
 
     _camera: type[Camera] = FilesCamera
     _focus: type[FocusStage] = FilesFocusStage
     _manipulator: type[Manipulator] = FilesManipulator
     _platform: type[Platform] = FilesPlatform
+    _reports: type[Reports] = FrameSet

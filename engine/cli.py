@@ -160,7 +160,10 @@ def _parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("replay", help="open a run's recording in the Rerun viewer")
     rp.add_argument(
-        "run_dir", type=Path, help="a run folder, a run id (or a prefix of one) under --logs, or a .rrd file"
+        "run_dir",
+        type=Path,
+        help="a run folder, a run id (or a prefix of one) under --logs, or a .rrd file; "
+        "with --reexecute also a frame set made elsewhere (a folder with frames/frames.jsonl)",
     )
     rp.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
     rp.add_argument("--web-port", type=int, default=None, help="web viewer port (default: a free one)")
@@ -171,7 +174,11 @@ def _parser() -> argparse.ArgumentParser:
         help="run the recipe again on the run's recorded frames and compare the outputs with the old ones",
     )
     rp.add_argument(
-        "--recipe", type=Path, default=None, help="with --reexecute: this recipe instead of the run's own"
+        "--recipe",
+        type=Path,
+        default=None,
+        help="with --reexecute: this recipe (a file or a shipped recipe's name) instead of the run's own; "
+        "needed for a frame set made elsewhere",
     )
     _sets(rp, "with --reexecute: override a recipe field (repeatable)")
     _logs(rp, "where run records are, to look the run id up in; with --reexecute also where the new run goes")

@@ -27,6 +27,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     given: Path = args.run_dir
     if given.is_file() and given.name not in ("summary.json", "events.jsonl") and not args.reexecute:
         rrd = given  # a recording of its own (a .rrd file)
+    elif args.reexecute and given.is_dir():  # a run folder or a frame set: reexecute tells which
+        return _reexecute(args, given)
     else:  # a run folder, or a run id (or the start of one) under --logs, found as `show` finds it
         try:
             run_dir = resolve_run(str(given), logs_dir(args))
@@ -69,19 +71,7 @@ def _reexecute(args: argparse.Namespace, run_dir: Path) -> int:
     if args.json:
         print(json.dumps(outcome.as_json(), default=str))
     else:
-        print(f"re-executed {run_dir} on its frames: {outcome.status}; new record: {outcome.run_dir}")
-        print(
-            f"  {outcome.frames} frames served; largest distance to a recorded state: "
-            f"{outcome.max_distance:.6g} (um or deg)"
-        )
-        if outcome.error:
-            print(f"  error: {outcome.error}")
-        if outcome.differences:
-            print(f"  {len(outcome.differences)} of {outcome.compared} values differ:")
-            for path, old, new in outcome.differences:
-                print(f"    {path}: {old!r} -> {new!r}")
-        elif outcome.status == "succeeded":
-            print(f"  outputs identical ({outcome.compared} values compared)")
+        print("\n".join(outcome.lines(run_dir)))
     return EXIT_OK if outcome.status == "succeeded" else EXIT_FAILED
 
 

@@ -26,6 +26,7 @@ __all__ = [
     "GroundTruth",
     "Manipulator",
     "Platform",
+    "Reports",
     "Stacking",
     "Warnings",
 ]
@@ -157,4 +158,17 @@ class GroundTruth(Protocol):
 
     def truth(self) -> Mapping[str, Any]:
         """JSON-compatible ground truth (unit vectors in the manipulator frame, pixels, um)."""
+        ...
+
+
+@runtime_checkable
+class Reports(Protocol):
+    """A device with facts for the run record once the steps are done (a replay camera's set:
+    how far the frames it served were from the positions asked). The runner reads ``report()``
+    into ``summary.json``'s ``device_reports`` and records and prints each of its ``warnings``.
+    It is asked after every device is stopped and closed: it reports what the device holds, and
+    never talks to hardware."""
+
+    def report(self) -> Mapping[str, Any]:
+        """JSON-compatible facts; ``warnings``, if present, a list of lines for people."""
         ...

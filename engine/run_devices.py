@@ -5,6 +5,7 @@ and stopping and closing them whatever happens. Mixed into :class:`~microalign.e
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -13,7 +14,15 @@ from microalign.engine.compiled import Compiled, CompiledDevice
 from microalign.engine.context import DeviceContext, EmulationContext
 from microalign.engine.errors import DeviceError, LimitError, MicroalignError
 from microalign.engine.observe import Observers
-from microalign.engine.protocols import Camera, FocusStage, Frame, GroundTruth, Manipulator, Platform
+from microalign.engine.protocols import (
+    Camera,
+    FocusStage,
+    Frame,
+    GroundTruth,
+    Manipulator,
+    Platform,
+    Reports,
+)
 from microalign.engine.record import RunRecord, jsonable
 from microalign.engine.registry import device_refs
 from microalign.engine.run import RunInfo, StepInfo
@@ -194,6 +203,25 @@ class RunDevices:
                     out[name] = jsonable(dev.truth())
                 except Exception as exc:  # truth is for the record; never fail a run on it
                     out[name] = {"error": f"{type(exc).__name__}: {exc}"}
+        return out
+
+    def device_reports(self) -> dict[str, Any]:
+        """Each :class:`Reports` device's report, its warnings recorded and printed (a report that
+        fails is a warning itself: it is for the record, and never fails a run)."""
+        out: dict[str, Any] = {}
+        for name, dev in self.devices.items():
+            if not isinstance(dev, Reports):
+                continue
+            try:
+                report = jsonable(dict(dev.report()))
+            except Exception as exc:  # a report is for the record; never fail a run on it
+                report = {"warnings": [f"report(): {type(exc).__name__}: {exc}"]}
+            out[name] = report
+            lines = report.get("warnings")
+            for line in lines if isinstance(lines, list) else ():
+                message = f"device {name!r}: {line}"
+                self.record.event("warning", device=name, message=message)
+                print(f"warning: {message}", file=sys.stderr, flush=True)
         return out
 
     def stop_devices(self) -> list[str]:

@@ -416,7 +416,8 @@ class Runner(RunDevices, RunPolicy):
     def finish(
         self, status: RunStatus, truth_initial: dict[str, Any], duration: float, started: bool
     ) -> dict[str, Any]:
-        problems = self.stop_devices()
+        problems = self.stop_devices()  # first, whatever else fails: nothing may keep a device moving
+        reports = self.device_reports()
         if self.server is not None:
             self.server.close()
             self.server = None
@@ -468,6 +469,8 @@ class Runner(RunDevices, RunPolicy):
                     "duration_s": round(duration, 6),
                 },
             ]
+        if reports:
+            summary["device_reports"] = reports
         if truth_initial or truth_final:
             summary["truth"] = _merge_truth(truth_initial, truth_final)
         summary = jsonable_object(summary)
