@@ -226,6 +226,35 @@ FAMILIES: dict[str, tuple[str, ...]] = {
         "devices.bench.with.optics.dof_plateau_um=4",
     ),
 }
+RANDOM_MIX = "random_mix"
+"""A family of its own: every scene draws its image model at random (:func:`random_mix`)."""
+
+
+def random_mix(seed: int) -> tuple[str, ...]:
+    """Bench overrides drawn at random for the scene of this seed: the point-spread family and
+    its flat top, the sensor (bit depth, vignetting, dust, fixed pattern, gradient), the tube
+    (from a rod to a glass capillary whose lumen focuses light, with a halo) and the limb."""
+    rng = np.random.default_rng([7919, seed])
+    psf = str(rng.choice(["gaussian", "disc", "halo"]))
+    plateau = float(rng.uniform(0, 4)) if psf == "halo" else 0.0
+    gx, gy = rng.uniform(-0.15, 0.15, 2)
+    sensor = (
+        f"{{bit_depth: {int(rng.choice([8, 12, 16]))}, vignetting: {rng.uniform(0, 0.25):.3f}, "
+        f"dust_specks: {int(rng.integers(0, 41))}, prnu: {rng.uniform(0, 0.01):.4f}, "
+        f"dsnu: {rng.uniform(0, 0.003):.4f}, gradient: [{gx:.3f}, {gy:.3f}]}}"
+    )
+    tube = (
+        f"{{lumen_transmission: {rng.uniform(0.9, 1.15):.3f}, wall_transmission: {rng.uniform(0.3, 0.5):.3f}, "
+        f"halo_contrast: {rng.uniform(0, 0.35):.3f}}}"
+    )
+    return (
+        f"devices.bench.with.optics={{psf: {psf}, dof_plateau_um: {plateau:.2f}}}",
+        f"devices.bench.with.sensor={sensor}",
+        f"devices.bench.with.tube={tube}",
+        f"devices.bench.with.sphere={{limb_halo_contrast: {rng.uniform(0, 0.3):.3f}}}",
+    )
+
+
 FAMILY_MISALIGNMENT_DEG = (3.0, 15.0)
 """The families' scenes: hole and tube up to 15 deg apart at the start (the default bench's 10)."""
 
@@ -240,14 +269,18 @@ def bench_families(n: int = 20) -> dict[str, Any]:
     plugins = load_plugins()
     logs = Path(tempfile.mkdtemp(prefix="microalign-bench-families-"))
     figures: dict[str, Any] = {}
-    for name, sets in FAMILIES.items():
+    family_scenes = scenes(n, master_seed=2027, misalignment_deg=FAMILY_MISALIGNMENT_DEG)
+    for name in [*FAMILIES, RANDOM_MIX]:
+        sets_of = {
+            sc.seed: FAMILIES[name] if name in FAMILIES else random_mix(sc.seed) for sc in family_scenes
+        }
         try:  # the overrides are checked as any recipe's are, before a scene runs
-            load_recipe(RECIPE, plugins.registry, [*scenes(1)[0].sets(), *sets])
+            for sets in set(sets_of.values()):
+                load_recipe(RECIPE, plugins.registry, [*scenes(1)[0].sets(), *sets])
         except RecipeError as exc:  # this simulator has no such parameter
             print(f"  family {name}: skipped ({exc.problems[0].message})", file=sys.stderr, flush=True)
             continue
-        family_scenes = scenes(n, master_seed=2027, misalignment_deg=FAMILY_MISALIGNMENT_DEG)
-        results = [run_scene(scene, logs, plugins, sets) for scene in family_scenes]
+        results = [run_scene(scene, logs, plugins, sets_of[scene.seed]) for scene in family_scenes]
         ok = [r for r in results if r["status"] == "succeeded"]
         for r in results:
             if r["status"] != "succeeded":

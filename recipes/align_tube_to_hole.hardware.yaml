@@ -78,7 +78,7 @@ steps:
     with: {camera: cam_L, detector: sphere_edge, calibration: L}
   - id: sphere_L
     use: fit
-    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5}
+    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5, expected_radius_um: 250}
   - id: hole_seen_L
     use: select
     description: The hole, blurred, in a frame focused midway through where it can be.
@@ -109,7 +109,7 @@ steps:
       region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
   - id: rim_L
     use: fit
-    with: {points: "${rim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3}
+    with: {points: "${rim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3, expected_radius_um: 10}
   - id: tube_L
     use: select
     with:
@@ -130,7 +130,7 @@ steps:
     with: {camera: cam_R, detector: sphere_edge, calibration: R}
   - id: sphere_R
     use: fit
-    with: {points: "${edge_R.points_px}", model: circle, camera: cam_R, calibration: R, ransac_threshold_um: 0.5}
+    with: {points: "${edge_R.points_px}", model: circle, camera: cam_R, calibration: R, ransac_threshold_um: 0.5, expected_radius_um: 250}
   - id: hole_seen_R
     use: select
     description: The hole, blurred, in a frame focused midway through where it can be.
@@ -161,7 +161,7 @@ steps:
       region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
   - id: rim_R
     use: fit
-    with: {points: "${rim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3}
+    with: {points: "${rim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3, expected_radius_um: 10}
   - id: tube_R
     use: select
     with:
@@ -231,7 +231,7 @@ steps:
             region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
         - id: rerim_L
           use: fit
-          with: {points: "${rerim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3}
+          with: {points: "${rerim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3, expected_radius_um: 10}
         - id: rerim_points_R
           use: select
           with:
@@ -243,7 +243,7 @@ steps:
             region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
         - id: rerim_R
           use: fit
-          with: {points: "${rerim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3}
+          with: {points: "${rerim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3, expected_radius_um: 10}
         - id: rehole
           use: measure
           with:

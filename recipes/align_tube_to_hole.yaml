@@ -46,7 +46,7 @@ steps:
     with: {camera: cam_L, detector: sphere_edge, calibration: L}
   - id: sphere_L
     use: fit
-    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5}
+    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5, expected_radius_um: 250}
   - id: hole_seen_L
     use: select
     description: The hole, blurred, in a frame focused midway through where it can be.
@@ -77,7 +77,7 @@ steps:
       region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
   - id: rim_L
     use: fit
-    with: {points: "${rim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3}
+    with: {points: "${rim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3, expected_radius_um: 10}
   - id: tube_L
     use: select
     with:
@@ -98,7 +98,7 @@ steps:
     with: {camera: cam_R, detector: sphere_edge, calibration: R}
   - id: sphere_R
     use: fit
-    with: {points: "${edge_R.points_px}", model: circle, camera: cam_R, calibration: R, ransac_threshold_um: 0.5}
+    with: {points: "${edge_R.points_px}", model: circle, camera: cam_R, calibration: R, ransac_threshold_um: 0.5, expected_radius_um: 250}
   - id: hole_seen_R
     use: select
     description: The hole, blurred, in a frame focused midway through where it can be.
@@ -129,7 +129,7 @@ steps:
       region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
   - id: rim_R
     use: fit
-    with: {points: "${rim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3}
+    with: {points: "${rim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3, expected_radius_um: 10}
   - id: tube_R
     use: select
     with:
@@ -199,7 +199,7 @@ steps:
             region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
         - id: rerim_L
           use: fit
-          with: {points: "${rerim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3}
+          with: {points: "${rerim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3, expected_radius_um: 10}
         - id: rerim_points_R
           use: select
           with:
@@ -211,7 +211,7 @@ steps:
             region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
         - id: rerim_R
           use: fit
-          with: {points: "${rerim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3}
+          with: {points: "${rerim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3, expected_radius_um: 10}
         - id: rehole
           use: measure
           with:

@@ -36,7 +36,7 @@ steps:
     with: {camera: cam_L, detector: sphere_edge, calibration: L}
   - id: sphere_L
     use: fit
-    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5}
+    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5, expected_radius_um: 250}
   - id: equator_R
     use: focus
     with: {camera: cam_R, stage: focus_R, range_um: 30, max_frames: 8}
@@ -45,7 +45,7 @@ steps:
     with: {camera: cam_R, detector: sphere_edge, calibration: R}
   - id: sphere_R
     use: fit
-    with: {points: "${edge_R.points_px}", model: circle, camera: cam_R, calibration: R, ransac_threshold_um: 0.5}
+    with: {points: "${edge_R.points_px}", model: circle, camera: cam_R, calibration: R, ransac_threshold_um: 0.5, expected_radius_um: 250}
 
   - id: cal
     use: calibrate

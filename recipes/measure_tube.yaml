@@ -33,7 +33,7 @@ steps:
     with: {camera: cam_L, detector: sphere_edge, calibration: L}
   - id: sphere_L
     use: fit
-    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5}
+    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5, expected_radius_um: 250}
   - id: tube_L
     use: select
     with:
@@ -52,7 +52,7 @@ steps:
     with: {camera: cam_R, detector: sphere_edge, calibration: R}
   - id: sphere_R
     use: fit
-    with: {points: "${edge_R.points_px}", model: circle, camera: cam_R, calibration: R, ransac_threshold_um: 0.5}
+    with: {points: "${edge_R.points_px}", model: circle, camera: cam_R, calibration: R, ransac_threshold_um: 0.5, expected_radius_um: 250}
   - id: tube_R
     use: select
     with:

@@ -15,7 +15,7 @@ steps:
     with: {camera: cam_L, detector: sphere_edge, calibration: L}
   - id: sphere_L
     use: fit
-    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5}
+    with: {points: "${edge_L.points_px}", model: circle, camera: cam_L, calibration: L, ransac_threshold_um: 0.5, expected_radius_um: 250}
 outputs:
   focus_um: ${equator_L.best_um}
   centre_u_px: ${sphere_L.center_px[0]}

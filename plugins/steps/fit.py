@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from microalign.engine import DeviceRef, StepContext, hookimpl, step
 from microalign.engine.errors import FitError
@@ -38,6 +38,22 @@ class FitParams(Model):
     )
     min_points: int = Field(3, ge=2, description="Fewest points accepted (at least what the model needs).")
     max_rms_um: float | None = Field(None, gt=0, description="Fail when the RMS residual is larger.")
+    expected_radius_um: float | None = Field(
+        None,
+        gt=0,
+        description="What is known of the size (um; px when fitting in pixels): a circle's radius, or an "
+        "ellipse's major half-axis (a circle's radius, seen from any side). RANSAC then draws only shapes of "
+        "that size, and a fit outside radius_tolerance of it fails.",
+    )
+    radius_tolerance: float = Field(
+        0.2, gt=0, lt=1, description="How far (a fraction) the fitted size may be from expected_radius_um."
+    )
+
+    @model_validator(mode="after")
+    def _sized(self) -> FitParams:
+        if self.expected_radius_um is not None and self.model == "line":
+            raise ValueError("expected_radius_um is for a circle or an ellipse, not a line")
+        return self
 
 
 class FitOutputs(Model):
@@ -78,8 +94,16 @@ def fit(ctx: StepContext, params: FitParams) -> FitOutputs:
     thr = params.ransac_threshold_um
     label = params.label or ctx.step.id
     out: dict[str, object] = {}
+    size = (
+        None
+        if params.expected_radius_um is None
+        else (
+            (1 - params.radius_tolerance) * params.expected_radius_um,
+            (1 + params.radius_tolerance) * params.expected_radius_um,
+        )
+    )
     if params.model == "circle":
-        c = fit_circle(q, ransac_threshold=thr)
+        c = fit_circle(q, ransac_threshold=thr, radius_range=size)
         center = np.array(c.center) / scale
         radius_px = c.radius / float(scale.mean())
         res, inl, sig = (
@@ -91,7 +115,7 @@ def fit(ctx: StepContext, params: FitParams) -> FitOutputs:
         if params.camera:
             ctx.log.circle(params.camera, label, (center[0], center[1]), radius_px)
     elif params.model == "ellipse":
-        e = fit_ellipse(q, ransac_threshold=thr)
+        e = fit_ellipse(q, ransac_threshold=thr, major_half_axis_range=size)
         center = np.array(e.center) / scale
         res, inl, sig = (
             e.residuals,

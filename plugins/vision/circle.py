@@ -119,6 +119,7 @@ def fit_circle(
     ransac_iterations: int = 200,
     seed: int = 0,
     min_inlier_fraction: float = 0.2,
+    radius_range: tuple[float, float] | None = None,
 ) -> CircleFit:
     """Fit a circle to ``(N, 2)`` points, ``N >= 3``.
 
@@ -130,6 +131,10 @@ def fit_circle(
     with ``np.random.default_rng(seed)``; inliers are ``|residual| < threshold``. The best
     consensus is refitted with ``method``, its inliers re-selected and refitted once more. Fails if
     fewer than 3 or fewer than ``min_inlier_fraction`` of the points are inliers.
+
+    ``radius_range`` ``(lo, hi)`` (points' units): what is known of the circle's size. RANSAC then
+    draws only circles of that size (a ring of another size nearby cannot take the consensus), and
+    a fitted radius outside it is a FitError saying what was fitted.
 
     The sigmas always come from the geometric residuals and Jacobian at the returned circle.
     """
@@ -143,6 +148,9 @@ def fit_circle(
         rng = np.random.default_rng(seed)
         circles = _circumcircles(q, distinct_samples(rng, len(q), 3, ransac_iterations))
         res = np.hypot(q[:, 0] - circles[:, :1], q[:, 1] - circles[:, 1:2]) - circles[:, 2:]
+        if radius_range is not None:  # circles of another size are not candidates
+            sized = (circles[:, 2:] * scale >= radius_range[0]) & (circles[:, 2:] * scale <= radius_range[1])
+            res = np.where(sized, res, np.inf)
         inliers = np.abs(res[consensus(res, thr)]) < thr
         for _ in range(2):
             check_inliers(inliers, 3, min_inlier_fraction, "circle")
@@ -150,6 +158,12 @@ def fit_circle(
             inliers = np.abs(_circle_residuals(q, params)[0]) < thr
         check_inliers(inliers, 3, min_inlier_fraction, "circle")
     params, iterations = _fit_circle_once(q[inliers], method)
+    if radius_range is not None and not radius_range[0] <= scale * params[2] <= radius_range[1]:
+        raise FitError(
+            f"circle fit: radius {scale * params[2]:.4g} at ({mean[0] + scale * params[0]:.4g}, "
+            f"{mean[1] + scale * params[1]:.4g}), outside the expected {radius_range[0]:.4g} .. "
+            f"{radius_range[1]:.4g} ({int(inliers.sum())} of {len(q)} points): not the circle expected"
+        )
     res, _ = _circle_residuals(q, params)
     _, jac = _circle_residuals(q[inliers], params)
     cov = covariance(jac, sigma2(res[inliers], 3))

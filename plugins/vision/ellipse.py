@@ -146,8 +146,11 @@ def _ellipse_residuals(q: F64, params: F64) -> tuple[F64, F64] | None:
     return sign * dist, jac
 
 
-def _ransac_ellipse(q: F64, thr: float, iterations: int, seed: int) -> NDArray[np.bool_]:
-    """Inliers of the best 5-point conic that is an ellipse, by Sampson distance."""
+def _ransac_ellipse(
+    q: F64, thr: float, iterations: int, seed: int, major: tuple[float, float] | None = None
+) -> NDArray[np.bool_]:
+    """Inliers of the best 5-point conic that is an ellipse (with its major half-axis in ``major``,
+    in ``q``'s units, if given), by Sampson distance."""
     idx = distinct_samples(np.random.default_rng(seed), len(q), 5, iterations)
     s = q[idx]
     rows = np.stack([s[..., 0] ** 2, s[..., 0] * s[..., 1], s[..., 1] ** 2, s[..., 0], s[..., 1]], axis=-1)
@@ -158,9 +161,28 @@ def _ransac_ellipse(q: F64, thr: float, iterations: int, seed: int) -> NDArray[n
     val = a * x * x + b * x * y + c * y * y + d * x + e * y + f  # Sampson distances, (H, N)
     grad = np.hypot(2 * a * x + b * y + d, b * x + 2 * c * y + e)
     good = (4 * a * c - b * b > 0) & np.all(grad > 0, axis=1, keepdims=True)
+    if major is not None:
+        good &= _major_in(conics, major)[:, None]
     res = np.where(good, val / np.where(grad > 0, grad, 1.0), np.inf)
     best: NDArray[np.bool_] = np.abs(res[consensus(res, thr)]) < thr
     return best
+
+
+def _major_in(conics: F64, major: tuple[float, float]) -> NDArray[np.bool_]:
+    """For ``(H, 6)`` conics, whether each is an ellipse with its major half-axis in ``major``:
+    about its centre ``x0`` the conic is ``x^T M x = -F'``, half-axes ``sqrt(-F' / lambda_i(M))``
+    (a conic and its negative are one curve: each is signed so that ``M`` is positive first)."""
+    a, b, c, d, e, f = (conics * np.where(conics[:, :1] + conics[:, 2:3] < 0, -1.0, 1.0)).T  # M positive
+    det = a * c - b * b / 4
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x0 = (b * e / 4 - c * d / 2) / det
+        y0 = (b * d / 4 - a * e / 2) / det
+        g = f + (d * x0 + e * y0) / 2  # the constant term about the centre
+        mean, half_gap = (a + c) / 2, np.hypot((a - c) / 2, b / 2)
+        smallest = mean - half_gap  # the smaller eigenvalue of M: along the major axis
+        semi = np.sqrt(-g / smallest)
+    ok: NDArray[np.bool_] = (det > 0) & np.isfinite(semi) & (semi >= major[0]) & (semi <= major[1])
+    return ok
 
 
 def _sampson(q: F64, conic: F64) -> F64:
@@ -228,6 +250,7 @@ def fit_ellipse(
     ransac_iterations: int = 300,
     seed: int = 0,
     min_inlier_fraction: float = 0.2,
+    major_half_axis_range: tuple[float, float] | None = None,
 ) -> EllipseFit:
     """Fit an ellipse to ``(N, 2)`` points, ``N >= 5``.
 
@@ -235,6 +258,11 @@ def fit_ellipse(
     short arcs; docs/method.md). ``"geometric"``: Levenberg-Marquardt on the orthogonal distances,
     parametrised by centre, half axes and angle, seeded with the direct fit. RANSAC as in
     :func:`fit_circle`, over 5-point conics, scored by Sampson distance ``Q(p) / |grad Q(p)|``.
+
+    ``major_half_axis_range`` ``(lo, hi)`` (points' units): what is known of the size. A circle
+    seen from any side is an ellipse whose major half-axis is its radius; RANSAC then draws only
+    ellipses of that size (four times ``ransac_iterations`` of them: most samples are dropped),
+    and a fitted one outside it is a FitError saying what was fitted.
     """
     p = as_points(points, 5, "ellipse")
     q, mean, scale = normalise(p, "ellipse")
@@ -243,7 +271,17 @@ def fit_ellipse(
         if not ransac_threshold > 0:
             raise FitError(f"ellipse fit: ransac_threshold must be positive, got {ransac_threshold}")
         thr = ransac_threshold / scale
-        inliers = _ransac_ellipse(q, thr, ransac_iterations, seed)
+        major = (
+            None
+            if major_half_axis_range is None
+            else (
+                major_half_axis_range[0] / scale,
+                major_half_axis_range[1] / scale,
+            )
+        )
+        # with a known size most 5-point samples give another size and are dropped: draw 4x more
+        draws = ransac_iterations if major is None else 4 * ransac_iterations
+        inliers = _ransac_ellipse(q, thr, draws, seed, major)
         for _ in range(2):
             check_inliers(inliers, 5, min_inlier_fraction, "ellipse")
             params, _ = _fit_ellipse_once(q[inliers], method)
@@ -262,6 +300,14 @@ def fit_ellipse(
     cx, cy, a, b, th = params
     if a < b:  # keep a >= b: the same ellipse with the axes' roles and the angle swapped
         a, b, th, sig = b, a, th + math.pi / 2, sig[[0, 1, 3, 2, 4]]
+    if major_half_axis_range is not None and not (
+        major_half_axis_range[0] <= scale * a <= major_half_axis_range[1]
+    ):
+        raise FitError(
+            f"ellipse fit: half-axes {scale * a:.4g} x {scale * b:.4g} at ({mean[0] + scale * cx:.4g}, "
+            f"{mean[1] + scale * cy:.4g}), the major one outside the expected {major_half_axis_range[0]:.4g} "
+            f".. {major_half_axis_range[1]:.4g} ({int(inliers.sum())} of {len(q)} points): not the ring expected"
+        )
     angle = math.degrees(th) % 180.0
     angle = angle - 180.0 if angle > 90.0 else angle
     return EllipseFit(

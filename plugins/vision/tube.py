@@ -360,6 +360,12 @@ class TubeStrip:
             j = j[(j >= 0) & (j < len(self.s))]
             j = j[: len(j) if self.valid[j].all() else int(np.argmin(self.valid[j]))]
             ends.append(len(j) >= 3 and float(self.mass[j].min()) < 0.15 * self.level)
+        along_hint = None if hint is None else float(geom.px(self.t) @ np.asarray(hint, dtype=np.float64))
+        if not self.dark_band and along_hint:
+            # Seen by its edges, a capillary whose dark walls and bright lumen cancel fades away
+            # where it is blurred, and there it seems to end: only the end the hint says is the tip
+            # counts as one (the sharp walls are checked against the tube's diameter below).
+            ends = [ends[0] and along_hint > 0, ends[1] and along_hint < 0]
         if all(ends):
             raise MeasurementError(
                 f"tube: the dark band found in the roi {box} ends inside it at both ends "
@@ -370,7 +376,7 @@ class TubeStrip:
                 f"tube: no tip visible in the roi {box} (the band runs out of it at both ends) "
                 "and no direction_hint given to orient it"
             )
-        sign = 1 if (ends[0] if any(ends) else float(geom.px(self.t) @ np.asarray(hint)) >= 0) else -1
+        sign = 1 if (ends[0] if any(ends) else (along_hint or 0.0) >= 0) else -1
         order = np.arange(self.a, self.b)[::sign]
         mass = self.mass[order]
         s_tip = None
