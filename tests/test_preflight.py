@@ -26,7 +26,8 @@ ALIGN = ROOT / "recipes" / "align_tube_to_hole.yaml"
         ),
         (
             "devices.focus_L.with.limits_um=[-5000, 100]",
-            r"step 'hole_seen_L' \(select\): device 'focus_L': move_to\(139\.99\d*\): 139\.99\d* um is outside the limits "
+            # the equator's focus (about 0) plus the recipe's 140 um
+            r"step 'hole_seen_L' \(select\): device 'focus_L': move_to\((1(?:39|40)\.\d+)\): \1 um is outside the limits "
             r"\[-5000, 100\] um of the real device; nothing moved",
         ),
     ],

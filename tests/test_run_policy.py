@@ -152,7 +152,9 @@ def test_on_error_skip_goes_on_without_the_step(tmp_path, plugins) -> None:
     with: {text: "focus at ${equator_L.best_um}"}
 """
     )
-    summary, events = run(recipe(tmp_path, steps, cam_fault="{after: 8, lasts_s: 60}"), plugins)
+    clean, _ = run(recipe(tmp_path, FOCUS), plugins)
+    frames = clean["steps"]["equator_L"]["frames"]  # the camera fails from the next frame on
+    summary, events = run(recipe(tmp_path, steps, cam_fault=f"{{after: {frames}, lasts_s: 60}}"), plugins)
     assert summary["status"] == "succeeded" and summary["error"] is None
     assert "snapshot" not in summary["steps"] and "after" in summary["steps"]
     (skipped,) = summary["control"]["skipped_on_error"]

@@ -176,7 +176,7 @@ os.kill(os.getpid(), signal.SIGKILL)  # no stop(), no atexit
         except psutil.NoSuchProcess:
             return False
 
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 30  # a loaded machine takes its time; what matters is that they go
     while any(map(running, pids)) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not any(map(running, pids))
