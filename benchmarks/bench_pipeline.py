@@ -217,6 +217,12 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "fixed_pattern": (
         "devices.bench.with.sensor={bit_depth: 16, prnu: 0.01, dsnu: 0.003, hot_pixels: 200, dust_specks: 10}",
     ),
+    "small_sensor": (
+        # 640 x 480 px at the same optics: a 198 x 150 um field, the tube brought 40 um from the
+        # hole so that it is in view (the default 100 um leaves 40 um of it in the frame)
+        "devices.bench.with.cameras={L: {image_size_px: [640, 480]}, R: {image_size_px: [640, 480]}}",
+        "devices.bench.with.tube.standoff_um=60",
+    ),
     "large_sensor": (
         "devices.bench.with.cameras={L: {image_size_px: [2048, 1536]}, R: {image_size_px: [2048, 1536]}}",
     ),
@@ -257,6 +263,10 @@ def random_mix(seed: int) -> tuple[str, ...]:
 
 FAMILY_MISALIGNMENT_DEG = (3.0, 15.0)
 """The families' scenes: hole and tube up to 15 deg apart at the start (the default bench's 10)."""
+SMALL_FIELD_MISALIGNMENT_DEG = (3.0, 8.0)
+"""The small sensor's: turning the sphere by more moves the hole (some 4.4 um per degree) out of
+its 198 x 150 um field, so that the closed loop cannot see it again: the scene's limit, not the
+detectors'."""
 
 
 def bench_families(n: int = 20) -> dict[str, Any]:
@@ -269,8 +279,14 @@ def bench_families(n: int = 20) -> dict[str, Any]:
     plugins = load_plugins()
     logs = Path(tempfile.mkdtemp(prefix="microalign-bench-families-"))
     figures: dict[str, Any] = {}
-    family_scenes = scenes(n, master_seed=2027, misalignment_deg=FAMILY_MISALIGNMENT_DEG)
     for name in [*FAMILIES, RANDOM_MIX]:
+        family_scenes = scenes(
+            n,
+            master_seed=2027,
+            misalignment_deg=SMALL_FIELD_MISALIGNMENT_DEG
+            if name == "small_sensor"
+            else FAMILY_MISALIGNMENT_DEG,
+        )
         sets_of = {
             sc.seed: FAMILIES[name] if name in FAMILIES else random_mix(sc.seed) for sc in family_scenes
         }

@@ -114,3 +114,20 @@ def _events(summary) -> list[dict]:
 
     path = Path(summary["run_dir"]) / "events.jsonl"
     return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_a_small_sensor_whose_sweep_straddles_the_sharp_stretch(plugins, tmp_path) -> None:
+    """640 x 480 px at 0.31 um/px: a 198 x 150 um field, the tube brought 40 um from the hole so
+    that some 60 um of it are in view. The sharp stretch is then in view over a few um of focus,
+    which the sweep's 25 um steps straddle (one frame has it at the tip, the next past the frame's
+    edge); the sweep looks between them, and the tube is measured as well as on a large sensor."""
+    small = "devices.bench.with.cameras={L: {image_size_px: [640, 480]}, R: {image_size_px: [640, 480]}}"
+    summary = run(
+        plugins, "align_tube_to_hole.yaml", tmp_path, *PAPER.sets(), small, "devices.bench.with.tube.standoff_um=40"
+    )
+    out, truth = summary["outputs"], summary["truth"]
+    assert angle(out["tube_vector"], truth["tube_vector"]) <= 0.05
+    assert angle(out["hole_vector"], truth["hole_vector_initial"]) <= 0.05
+    assert truth["hole_tube_angle_deg"] <= 0.05
+    tube_frames = summary["steps"]["tube_L"]["frames"] + summary["steps"]["tube_R"]["frames"]
+    assert tube_frames <= 2 * (5 + 4 + 3)  # the sweep, its extensions, and the looks between

@@ -118,3 +118,16 @@ def test_a_dust_speck_does_not_cut_the_tube_in_two(at_um: float, across_um: floa
     assert abs(_offset_px(found.point_px, tip, d_axis)) < 0.05
     direction = np.array(found.direction_px) * np.array(SCALE)
     assert math.degrees(math.acos(min(1.0, direction @ d_axis / np.linalg.norm(direction)))) < 0.2
+
+
+def test_the_frames_that_straddle_the_sharp_stretch_are_bracketed() -> None:
+    """Midway between a focus where the stretch was at the tip's end and the next where it was
+    past the roi's edge (or either beside a frame where it was found); other failures are no
+    evidence and are skipped over."""
+    from microalign.plugins.steps.select import _straddled
+
+    assert _straddled({100.0: "tip", 125.0: "edge", 150.0: "edge"}, []) == [112.5]
+    assert _straddled({100.0: "tip", 150.0: "edge"}, [125.0]) == [112.5, 137.5]
+    assert _straddled({100.0: "edge", 125.0: "tip"}, []) == [112.5]  # either direction
+    assert _straddled({100.0: "tip", 125.0: "tip"}, []) == []
+    assert _straddled({}, [100.0, 125.0]) == []

@@ -19,6 +19,7 @@ Points are ``(u, v)`` pixels; what they belong to goes to the record with them.
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
@@ -199,6 +200,19 @@ class _Stack:
         return out + ([hi + spacing * k for k in range(1, count + 1)] if high else [])
 
 
+def _straddled(ends: dict[float, str], found_at: list[float]) -> list[float]:
+    """Focus positions midway between neighbouring frames that bracket the sharp stretch being in
+    view: one with it at the tip's end and one with it past the roi's edge, or either of those
+    next to a frame where it was found. Positions are in um; frames of any other failure are not
+    evidence either way and are skipped over."""
+    kinds = sorted([(at, end) for at, end in ends.items()] + [(at, "found") for at in found_at])
+    out = []
+    for (a, ka), (b, kb) in itertools.pairwise(kinds):
+        if ka != kb and b - a > 0.5:
+            out.append((a + b) / 2)
+    return out
+
+
 def _circle(c: Any) -> tuple[tuple[float, float], float] | None:
     return None if c is None else ((float(c.center_px[0]), float(c.center_px[1])), float(c.radius_px))
 
@@ -282,7 +296,7 @@ def _hole(ctx: StepContext, params: SelectParams, stack: _Stack, scale: Pixel, l
 
 def _tube(ctx: StepContext, params: SelectParams, stack: _Stack, scale: Pixel, label: str) -> SelectOutputs:
     from microalign.plugins.vision.fit import fit_line
-    from microalign.plugins.vision.tube import find_tube
+    from microalign.plugins.vision.tube import StretchOutOfView, find_tube
 
     region = params.region
     hint = None
@@ -291,7 +305,8 @@ def _tube(ctx: StepContext, params: SelectParams, stack: _Stack, scale: Pixel, l
         h, w = stack.frames[0].shape[:2]
         away = np.array([(w - 1) / 2, (h - 1) / 2]) - np.array(region.outside.center_px)
         hint = (float(away[0]), float(away[1]))
-    found, failures = [], []
+    found, failures, found_at = [], [], []
+    ends: dict[float, str] = {}  # where the sharp stretch was out of view, and at which end
 
     def detect(image: Any, at: float) -> None:
         try:
@@ -305,21 +320,36 @@ def _tube(ctx: StepContext, params: SelectParams, stack: _Stack, scale: Pixel, l
                     direction_hint=hint,
                 )
             )
+            found_at.append(at)
+        except StretchOutOfView as exc:
+            ends[at] = exc.end
+            failures.append(f"{at:.1f} um: {exc}")
         except MeasurementError as exc:
             failures.append(f"{at:.1f} um: {exc}")
 
     for image, at in zip(stack.frames, stack.positions, strict=True):
         ctx.check_cancelled()  # a safe point per frame searched (a pause holds here)
         detect(image, at)
-    # Too few frames with a sharp stretch in view: sweep on beyond both ends (twice at most).
-    for _ in range(2):
-        if len(found) >= 2:
+    # Too few frames with a sharp stretch in view. A field that shows little of the tube has the
+    # stretch in view over a short range of focus, which the sweep's steps may straddle: between
+    # a frame where it was at the tip's end and the next where it was past the roi's edge, it was
+    # in view, so look there (three times at most). Without such evidence, sweep on beyond both
+    # ends (twice at most).
+    looks, extensions = 3, 2
+    while len(found) < 2:
+        between = _straddled(ends, found_at)[:2] if looks else []
+        if between:
+            looks -= 1
+            why = "the sharp stretch lies between two frames of the sweep; looking there"
+        elif extensions:
+            extensions -= 1
+            between = stack.beyond(True, True, 1)
+            why = f"the sweep found the tube sharp in {len(found)} frames; sweeping on"
+        else:
             break
-        for image, at in zip(*stack.take(stack.beyond(True, True, 1)), strict=True):
+        for image, at in zip(*stack.take(between), strict=True):
             detect(image, at)
-        ctx.log.text(
-            f"{ctx.step.id}: the sweep found the tube sharp in {len(found)} frames; sweeping on", "debug"
-        )
+        ctx.log.text(f"{ctx.step.id}: {why}", "debug")
     if len(found) < 2:
         raise MeasurementError(
             f"tube: a sharp stretch was found in {len(found)} of {len(stack.frames)} frames, two are needed "

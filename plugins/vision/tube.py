@@ -42,7 +42,15 @@ from numpy.typing import NDArray
 
 from microalign.engine.errors import MeasurementError
 
-__all__ = ["TubeGeometry", "TubeObservation", "TubeStrip", "centreline", "coarse_axis", "find_tube"]
+__all__ = [
+    "StretchOutOfView",
+    "TubeGeometry",
+    "TubeObservation",
+    "TubeStrip",
+    "centreline",
+    "coarse_axis",
+    "find_tube",
+]
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -52,6 +60,16 @@ WIDTH_TOLERANCE = 0.25
 """How far (as a fraction) the sharp stretch's outer width may be from the tube's diameter."""
 _LAGS = 12
 """Neighbouring rows whose residual correlation enters the uncertainties."""
+
+
+class StretchOutOfView(MeasurementError):
+    """The tube was found, but not its sharp stretch: it lies at the tip's end of what is seen
+    (``end == "tip"``: the focus is at or in front of the tip) or past where the tube leaves the
+    roi (``end == "edge"``). Between a focus of each kind the stretch is in view."""
+
+    def __init__(self, message: str, end: str) -> None:
+        super().__init__(message)
+        self.end = end
 
 
 @dataclass(frozen=True)
@@ -559,14 +577,16 @@ def _sharp_centre(along: F64, prof: F64, box: Box, px_per_um: float) -> tuple[fl
     lo, hi = below[below < m], below[below > m]
     where = f"{along[m] * px_per_um:.0f} px from the tip"
     if len(lo) == 0:
-        raise MeasurementError(
+        raise StretchOutOfView(
             f"no sharp stretch on the tube in the roi {box}: the sharpness is highest {where} and does not "
-            "fall to half towards the tip (focus at or in front of the tip, or the sharp stretch too close to it)"
+            "fall to half towards the tip (focus at or in front of the tip, or the sharp stretch too close to it)",
+            "tip",
         )
     if len(hi) == 0:
-        raise MeasurementError(
+        raise StretchOutOfView(
             f"no sharp stretch on the tube in the roi {box}: the sharpness rises up to where the tube "
-            f"leaves the roi ({along[-1] * px_per_um:.0f} px from the tip)"
+            f"leaves the roi ({along[-1] * px_per_um:.0f} px from the tip)",
+            "edge",
         )
     if peak < 2.0 * max(floor, 1e-12):
         raise MeasurementError(
