@@ -123,7 +123,12 @@ def test_a_small_sensor_whose_sweep_straddles_the_sharp_stretch(plugins, tmp_pat
     edge); the sweep looks between them, and the tube is measured as well as on a large sensor."""
     small = "devices.bench.with.cameras={L: {image_size_px: [640, 480]}, R: {image_size_px: [640, 480]}}"
     summary = run(
-        plugins, "align_tube_to_hole.yaml", tmp_path, *PAPER.sets(), small, "devices.bench.with.tube.standoff_um=40"
+        plugins,
+        "align_tube_to_hole.yaml",
+        tmp_path,
+        *PAPER.sets(),
+        small,
+        "devices.bench.with.tube.standoff_um=40",
     )
     out, truth = summary["outputs"], summary["truth"]
     assert angle(out["tube_vector"], truth["tube_vector"]) <= 0.05
