@@ -128,6 +128,8 @@ def test_the_frames_that_straddle_the_sharp_stretch_are_bracketed() -> None:
 
     assert _straddled({100.0: "tip", 125.0: "edge", 150.0: "edge"}, []) == [112.5]
     assert _straddled({100.0: "tip", 150.0: "edge"}, [125.0]) == [112.5, 137.5]
+    # one frame found, the next past the edge: look between them, and as far on its other side
+    assert _straddled({163.0: "edge"}, [138.0]) == [125.5, 150.5]
     assert _straddled({100.0: "edge", 125.0: "tip"}, []) == [112.5]  # either direction
     assert _straddled({100.0: "tip", 125.0: "tip"}, []) == []
     assert _straddled({}, [100.0, 125.0]) == []

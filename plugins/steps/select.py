@@ -203,14 +203,22 @@ class _Stack:
 def _straddled(ends: dict[float, str], found_at: list[float]) -> list[float]:
     """Focus positions midway between neighbouring frames that bracket the sharp stretch being in
     view: one with it at the tip's end and one with it past the roi's edge, or either of those
-    next to a frame where it was found. Positions are in um; frames of any other failure are not
-    evidence either way and are skipped over."""
+    next to a frame where it was found (and then as far on that frame's other side too, unless a
+    frame was taken there). Positions are in um; frames of any other failure are not evidence
+    either way and are skipped over."""
     kinds = sorted([(at, end) for at, end in ends.items()] + [(at, "found") for at in found_at])
-    out = []
+    taken = [at for at, _ in kinds]
+    out: list[float] = []
     for (a, ka), (b, kb) in itertools.pairwise(kinds):
-        if ka != kb and b - a > 0.5:
-            out.append((a + b) / 2)
-    return out
+        if ka == kb or b - a <= 0.5:
+            continue
+        out.append((a + b) / 2)
+        if "found" in (ka, kb):  # the stretch was in view there: as likely on its other side
+            found, other = (a, b) if ka == "found" else (b, a)
+            mirror = 2 * found - (a + b) / 2
+            if min(abs(mirror - t) for t in taken) > 0.5 * abs(other - found) - 1e-9:
+                out.append(mirror)
+    return sorted(set(out))
 
 
 def _circle(c: Any) -> tuple[tuple[float, float], float] | None:
@@ -337,7 +345,7 @@ def _tube(ctx: StepContext, params: SelectParams, stack: _Stack, scale: Pixel, l
     # ends (twice at most).
     looks, extensions = 3, 2
     while len(found) < 2:
-        between = _straddled(ends, found_at)[:2] if looks else []
+        between = _straddled(ends, found_at)[:3] if looks else []
         if between:
             looks -= 1
             why = "the sharp stretch lies between two frames of the sweep; looking there"
