@@ -232,6 +232,31 @@ def test_a_ring_of_another_size_is_refused_not_taken_for_the_rim(a_um: float, b_
     assert "10 um" in str(info.value)
 
 
+def test_a_darker_ring_of_another_size_beside_the_hole_gives_way_to_the_hole() -> None:
+    """A tube's tip end (a ring 12.5 x 8.5 um, darker and thicker than the rim) 40 um from a 20 um
+    hole: the darkest blob of about a hole's size is the tip, whose ring fails the size check;
+    the next one is the hole, measured as if alone."""
+    kx, ky = SCALE
+    hole_centre = (300.4, 239.7)
+    hole = _elliptic_ring(10.0, 5.5, 30, hole_centre)
+    tip = _elliptic_ring(12.5, 8.5, 0, (hole_centre[0] + 40 / kx, hole_centre[1] + 5 / ky))
+    img = np.clip(hole * tip / BG * (1 - 0.3 * (tip < 0.5 * BG)), 0, 1)  # the tip's ring darker
+    rim = find_hole_rim([img, img], scale_um_per_px=SCALE)
+    assert np.hypot(*(np.array(rim.center_px) - hole_centre)) < 0.3
+    assert rim.half_axes_px[0] * min(SCALE) == pytest.approx(10.0, rel=0.03)
+
+
+def test_only_rings_of_other_sizes_are_each_refused_and_named() -> None:
+    kx = SCALE[0]
+    one = _elliptic_ring(14.0, 6.0, 30, (250.0, 240.0))
+    two = _elliptic_ring(6.0, 3.0, 0, (250.0 + 45 / kx, 240.0))
+    with pytest.raises(
+        MeasurementError,
+        match=r"^hole: none of the 2 dark structures of about its size is its rim: hole: the ring found",
+    ):
+        find_hole_rim([one * two / BG] * 2, scale_um_per_px=SCALE)
+
+
 FAILING = """\
 name: fail_select
 devices:

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from microalign.engine.errors import MeasurementError
 from microalign.plugins.vision.profiles import Rays, as_float_image, sample_rays
 
-__all__ = ["HoleRim", "find_hole_rim", "locate_hole"]
+__all__ = ["HoleRim", "find_hole_rim", "hole_candidates", "locate_hole"]
 
 F64 = NDArray[np.float64]
 Box = tuple[int, int, int, int]
@@ -74,6 +74,22 @@ def locate_hole(
 
     ``roi`` ``(u0, v0, u1, v1)`` and ``within`` ``((u, v), radius_px)`` restrict the search
     (for instance to the sphere's disc, away from the silhouette)."""
+    return hole_candidates(
+        image, scale_um_per_px=scale_um_per_px, hole_diameter_um=hole_diameter_um, roi=roi, within=within
+    )[0]
+
+
+def hole_candidates(
+    image: NDArray[np.generic],
+    *,
+    scale_um_per_px: tuple[float, float],
+    hole_diameter_um: float = 20.0,
+    roi: Box | None = None,
+    within: Circle | None = None,
+) -> list[tuple[tuple[float, float], Box]]:
+    """Every compact dark structure of about the hole's size, best supported first (as
+    :func:`locate_hole`'s); a MeasurementError when there is none. Blobs less than a hole's size
+    apart are one."""
     # A quarter of the resolution (a pixel is ~1.2 um) finds a 20 um hole well enough.
     f = 4
     full = as_float_image(image)
@@ -110,7 +126,7 @@ def locate_hole(
         cv2.GaussianBlur(img * weight_map, (0, 0), sigma)
         / np.maximum(cv2.GaussianBlur(weight_map, (0, 0), sigma), np.float32(1e-3)),
     )
-    best: tuple[float, NDArray[np.intp], NDArray[np.intp], F64] | None = None
+    blobs: list[tuple[float, NDArray[np.intp], NDArray[np.intp], F64]] = []
     for coarse in surroundings:
         dog = coarse - fine  # positive where darker than the surroundings
         noise = 1.4826 * float(np.median(np.abs(dog[allowed] - np.median(dog[allowed]))))
@@ -121,21 +137,28 @@ def locate_hole(
             if not 0.4 * size_px <= extent <= 2.5 * size_px:
                 continue
             vs, us = np.nonzero(labels == k)
-            score = float(dog[vs, us].sum())
-            if best is None or score > best[0]:
-                best = (score, vs, us, dog[vs, us].astype(np.float64))
-    if best is None:
+            blobs.append((float(dog[vs, us].sum()), vs, us, dog[vs, us].astype(np.float64)))
+    if not blobs:
         raise MeasurementError(
             f"hole: no dark structure of about {hole_diameter_um:g} um ({size_px:.0f} px) in the "
             "search region; is the hole in focus and inside the region?"
         )
-    _, vs, us, weight = best
-    cu = f * float((us * weight).sum() / weight.sum()) + (f - 1) / 2
-    cv = f * float((vs * weight).sum() / weight.sum()) + (f - 1) / 2
     h, w = full.shape
     half = int(1.2 * f * size_px)
-    box_out = (max(int(cu) - half, 0), max(int(cv) - half, 0), min(int(cu) + half, w), min(int(cv) + half, h))
-    return (cu, cv), box_out
+    out: list[tuple[tuple[float, float], Box]] = []
+    for _, vs, us, weight in sorted(blobs, key=lambda b: -b[0]):
+        cu = f * float((us * weight).sum() / weight.sum()) + (f - 1) / 2
+        cv = f * float((vs * weight).sum() / weight.sum()) + (f - 1) / 2
+        if any(math.hypot(cu - c[0], cv - c[1]) < f * size_px for c, _ in out):
+            continue  # the same blob under the other estimate of the surroundings
+        around = (
+            max(int(cu) - half, 0),
+            max(int(cv) - half, 0),
+            min(int(cu) + half, w),
+            min(int(cv) + half, h),
+        )
+        out.append(((cu, cv), around))
+    return out
 
 
 RIM_SIZE_TOLERANCE = 0.2
@@ -158,16 +181,47 @@ def find_hole_rim(
     middle frame otherwise, restricted by ``roi`` and ``within``)."""
     if not frames:
         raise MeasurementError("hole: no frames given")
+    if rough_center_px is not None:
+        return _rim_at(frames, rough_center_px, scale_um_per_px, hole_diameter_um, within, rays)
+    # The best-supported dark blob is the hole unless something else of about its size is darker
+    # (a tube's tip seen inside the disc): its ring then fails the size check, and the next is
+    # tried. Never a rim of another size.
+    candidates = hole_candidates(
+        frames[len(frames) // 2],
+        scale_um_per_px=scale_um_per_px,
+        hole_diameter_um=hole_diameter_um,
+        roi=roi,
+        within=within,
+    )[:MAX_CANDIDATES]
+    refused: list[str] = []
+    for rough, _ in candidates:
+        try:
+            return _rim_at(frames, rough, scale_um_per_px, hole_diameter_um, within, rays)
+        except MeasurementError as exc:
+            refused.append(str(exc))
+    if len(refused) == 1:
+        raise MeasurementError(refused[0])
+    raise MeasurementError(
+        f"hole: none of the {len(refused)} dark structures of about its size is its rim: "
+        + "; ".join(refused)
+    )
+
+
+MAX_CANDIDATES = 3
+"""How many dark blobs of about the hole's size are tried, best supported first."""
+
+
+def _rim_at(
+    frames: Sequence[NDArray[np.generic]],
+    rough_center_px: tuple[float, float],
+    scale_um_per_px: tuple[float, float],
+    hole_diameter_um: float,
+    within: Circle | None,
+    rays: int,
+) -> HoleRim:
+    """:func:`find_hole_rim` about one rough centre."""
     kx, ky = scale_um_per_px
     r_um = hole_diameter_um / 2
-    if rough_center_px is None:
-        rough_center_px, _ = locate_hole(
-            frames[len(frames) // 2],
-            scale_um_per_px=scale_um_per_px,
-            hole_diameter_um=hole_diameter_um,
-            roi=roi,
-            within=within,
-        )
     # Work on a crop around the hole: everything below samples within 2.5 radii of it.
     h, w = frames[0].shape
     reach = int(2.6 * r_um / min(kx, ky)) + 4
