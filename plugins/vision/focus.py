@@ -366,7 +366,9 @@ def _parabola_log(z: F64, t: F64, i: int) -> float | None:
     return float(np.clip(-c1 / (2 * c2), x1, x3))
 
 
-def _peak(samples: Sequence[FocusSample], final: bool = False) -> tuple[float, str, _ModelFit | None]:
+def _peak(
+    samples: Sequence[FocusSample], final: bool = False, flat_top: bool = True
+) -> tuple[float, str, _ModelFit | None]:
     z = np.array([s.position_um for s in samples], dtype=np.float64)
     t = np.array([s.value for s in samples], dtype=np.float64)
     order = np.argsort(z, kind="stable")
@@ -402,7 +404,7 @@ def _peak(samples: Sequence[FocusSample], final: bool = False) -> tuple[float, s
     # a flat top puts the best sample anywhere on it: a model of one may place the peak up to
     # two frames from it (and no farther: the top has a frame on each side by then)
     elo, ehi = float(z[max(i - 2, 0)]), float(z[min(i + 2, len(z) - 1)])
-    if fit is not None:
+    if fit is not None and flat_top:
         # Optics whose blur grows slowly across the depth of field (a flat top) misfit the edge
         # model on both sides of the peak alike, and that misfit inflates its 1-sigma: the
         # plateau variant takes the place of the edge model where it fits clearly better.
@@ -489,7 +491,9 @@ def search_focus(
         take(float(z))
     edge_step = spacing / 2
     while len(samples) < max_frames:
-        best, how, fit = _peak(samples)
+        # frames go where the edge model says: the plateau variant, fitted to a curve that is
+        # still mostly tails, widens the steps and leaves one slope of a sharp peak unsampled
+        best, how, fit = _peak(samples, flat_top=False)
         if how == "best-sample" and best in (lo, hi):
             # the peak is beyond the end, or between it and the next frame: look inside, closer
             # each time, until the frames say which (or the step is below the tolerance)

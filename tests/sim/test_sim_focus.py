@@ -111,3 +111,28 @@ def test_tube_sharp_stretch_is_where_the_focal_plane_cuts_the_axis(offset_um: fl
     assert abs(v_peak - v_pred) < 1.5
     assert 3 < stretch_um < 15
     assert math.isfinite(stretch_um)
+
+
+def test_the_focus_search_from_far_starts_samples_both_slopes_of_a_sharp_peak() -> None:
+    """The default bench's equator from starts up to 100 um off over +-120 um with 12 frames:
+    the peak is some 10 um wide in a 240 um range. Frames placed by a flat-topped model fitted
+    to a curve that is mostly tails all went to one slope, and the peak was up to 0.4 depth of
+    field off; every search must stay within 0.1."""
+    from microalign.plugins.vision.focus import focus_measure, search_focus
+
+    rng = np.random.default_rng(7)
+    rig = build_rig({"seed": 7})
+    dof = rig.truth()["depth_of_field_um"]
+    target = rig.truth()["cameras"]["L"]["focus_equator_um"]
+    for _ in range(12):
+        start = target + rng.uniform(-100, 100)
+        result = search_focus(
+            lambda z: focus_measure(rig.grab_at("L", z), "tenengrad"),
+            start,
+            120.0,
+            tolerance_um=0.35,
+            max_frames=12,
+        )
+        assert abs(result.best_um - target) <= 0.1 * dof, (
+            f"from {start - target:+.1f} um: {result.best_um - target:+.3f}"
+        )
