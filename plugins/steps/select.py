@@ -345,7 +345,9 @@ def _tube(ctx: StepContext, params: SelectParams, stack: _Stack, scale: Pixel, l
     # ends (twice at most).
     looks, extensions = 3, 2
     while len(found) < 2:
-        between = _straddled(ends, found_at)[:3] if looks else []
+        # (never twice at one focus: a frame that failed otherwise is no evidence, but was taken)
+        fresh = [z for z in _straddled(ends, found_at) if min(abs(z - p) for p in stack.positions) > 0.5]
+        between = fresh[:3] if looks else []
         if between:
             looks -= 1
             why = "the sharp stretch lies between two frames of the sweep; looking there"
