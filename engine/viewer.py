@@ -115,12 +115,17 @@ def _die_with_parent() -> Callable[[], None] | None:
     if not sys.platform.startswith("linux"):
         return None
     try:  # loaded here, not in the child, where between fork and exec little is safe
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
+        libc = ctypes.CDLL(None, use_errno=True)
+        prctl, set_handler = libc.prctl, libc.signal
     except (OSError, AttributeError):
         return None
+    set_handler.argtypes, set_handler.restype = [ctypes.c_int, ctypes.c_void_p], ctypes.c_void_p
     pr_set_pdeathsig = 1
 
     def preexec() -> None:
+        # An ignored SIGINT is inherited through exec (microalign started with nohup, or as a
+        # background job of a script): the shim would ignore the signal meant to stop it.
+        set_handler(int(signal.SIGINT), None)  # SIG_DFL
         prctl(pr_set_pdeathsig, int(signal.SIGINT), 0, 0, 0)
 
     return preexec

@@ -153,12 +153,18 @@ def test_the_launcher_imports_no_rerun() -> None:
     assert out.stdout.strip() == "False", out.stderr
 
 
-def test_a_killed_caller_leaves_no_viewer_behind(rrd: Path, quiet_home: None) -> None:
+@pytest.mark.parametrize("sigint", ["default", "ignored"])
+def test_a_killed_caller_leaves_no_viewer_behind(rrd: Path, quiet_home: None, sigint: str) -> None:
+    """Killed without stop(), the caller takes the viewer with it, also when it was started with
+    SIGINT ignored (nohup, a script's background job): that is inherited through exec, and the
+    viewer's shim would ignore the signal meant to stop it."""
     code = f"""
 import os, signal
 from pathlib import Path
 import psutil
 from microalign.engine.viewer import serve_web
+if {sigint == "ignored"}:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 server = serve_web(Path({str(rrd)!r}))
 server.wait_ready(30)
 shim = psutil.Process(server.pid)
