@@ -77,7 +77,9 @@ steps:
       region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
   - id: rim_L
     use: fit
-    with: {points: "${rim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3, expected_radius_um: 10}
+    with:
+      {points: "${rim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3,
+       expected_radius_um: 10, expected_tilt_deg: "${hole_focus_L.tilt_deg}", expected_azimuth_deg: "${hole_focus_L.azimuth_deg}"}
   - id: tube_L
     use: select
     with:
@@ -129,7 +131,9 @@ steps:
       region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
   - id: rim_R
     use: fit
-    with: {points: "${rim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3, expected_radius_um: 10}
+    with:
+      {points: "${rim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3,
+       expected_radius_um: 10, expected_tilt_deg: "${hole_focus_R.tilt_deg}", expected_azimuth_deg: "${hole_focus_R.azimuth_deg}"}
   - id: tube_R
     use: select
     with:
@@ -199,7 +203,9 @@ steps:
             region: {inside: {center_px: "${sphere_L.center_px}", radius_px: "${sphere_L.radius_px - 20}"}}
         - id: rerim_L
           use: fit
-          with: {points: "${rerim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3, expected_radius_um: 10}
+          with:
+            {points: "${rerim_points_L.points_px}", model: ellipse, camera: cam_L, calibration: L, ransac_threshold_um: 0.3,
+             expected_radius_um: 10, expected_tilt_deg: "${expect_L.tilt_deg}", expected_azimuth_deg: "${expect_L.azimuth_deg}"}
         - id: rerim_points_R
           use: select
           with:
@@ -211,7 +217,9 @@ steps:
             region: {inside: {center_px: "${sphere_R.center_px}", radius_px: "${sphere_R.radius_px - 20}"}}
         - id: rerim_R
           use: fit
-          with: {points: "${rerim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3, expected_radius_um: 10}
+          with:
+            {points: "${rerim_points_R.points_px}", model: ellipse, camera: cam_R, calibration: R, ransac_threshold_um: 0.3,
+             expected_radius_um: 10, expected_tilt_deg: "${expect_R.tilt_deg}", expected_azimuth_deg: "${expect_R.azimuth_deg}"}
         - id: rehole
           use: measure
           with:

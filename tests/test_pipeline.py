@@ -67,6 +67,13 @@ def test_the_closed_loop_aligns_the_hole_with_the_tube(plugins, tmp_path, scene)
         if e.get("event") == "step_finished" and e["step"] in ("turn", "returns") and e["status"] == "ok"
     ]
     assert truth["platform_angles_deg"] == pytest.approx(rotated[-1]["outputs"]["angles_deg"], abs=1e-9)
+    # the view each rim was checked against is the true one: the hole's tilt from each line of sight
+    for name in ("L", "R"):
+        a = np.asarray(truth["cameras"][name]["rotation"], float)[:, 2]
+        tilt = math.degrees(math.acos(abs(float(a @ np.asarray(truth["hole_vector_initial"])))))
+        assert summary["steps"][f"hole_focus_{name}"]["tilt_deg"] == pytest.approx(tilt, abs=2.0)
+        half_axes = summary["steps"][f"rim_{name}"]["half_axes_um"]
+        assert half_axes[1] / half_axes[0] == pytest.approx(math.cos(math.radians(tilt)), abs=0.01)
 
 
 def test_measure_hole_on_an_oblique_hole(plugins, tmp_path) -> None:

@@ -267,6 +267,11 @@ def test_predict_focus_from_a_direction_and_from_an_image_position(tmp_path, plu
     rho = math.hypot(300 * 0.310, 400 * 0.313)
     assert steps["seen"]["depth_um"] == pytest.approx(math.sqrt(250**2 - rho**2), abs=1e-9)
     assert steps["near"]["depth_um"] == pytest.approx(-steps["seen"]["depth_um"])
+    # how obliquely a rim there is seen: |cos tilt| = depth / distance; its normal's image direction
+    assert math.cos(math.radians(steps["along"]["tilt_deg"])) == pytest.approx(abs(a[2]), abs=1e-12)
+    assert steps["seen"]["tilt_deg"] == pytest.approx(math.degrees(math.asin(rho / 250)), abs=1e-9)
+    assert steps["near"]["tilt_deg"] == pytest.approx(steps["seen"]["tilt_deg"], abs=1e-12)
+    assert steps["seen"]["azimuth_deg"] == pytest.approx(math.degrees(math.atan2(400 * 0.313, 300 * 0.310)))
 
 
 def test_predict_focus_refuses_a_point_off_the_sphere(tmp_path, plugins) -> None:

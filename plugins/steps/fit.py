@@ -10,7 +10,8 @@ optionally inside RANSAC. Results are reported in pixels (centres) and micrometr
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import math
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -19,6 +20,9 @@ from microalign.engine import DeviceRef, StepContext, hookimpl, step
 from microalign.engine.errors import FitError
 from microalign.engine.protocols import Camera
 from microalign.plugins.steps.common import Model, Pixel, scales
+
+if TYPE_CHECKING:
+    from microalign.plugins.vision.ellipse import EllipseFit
 
 
 class FitParams(Model):
@@ -48,12 +52,55 @@ class FitParams(Model):
     radius_tolerance: float = Field(
         0.2, gt=0, lt=1, description="How far (a fraction) the fitted size may be from expected_radius_um."
     )
+    expected_tilt_deg: float | None = Field(
+        None,
+        ge=0,
+        le=90,
+        description="Ellipse: the angle between the circle's normal and the line of sight (e.g. "
+        "${predict_step.tilt_deg}): it is seen foreshortened to b/a = cos(tilt). RANSAC then draws only "
+        "ellipses of that shape, and a fit of another fails.",
+    )
+    expected_azimuth_deg: float | None = Field(
+        None,
+        description="Ellipse: the image direction (from +u towards +v) of the circle's normal (e.g. "
+        "${predict_step.azimuth_deg}); the minor axis lies along it. Checked where the tilt makes it "
+        "defined.",
+    )
+    tilt_tolerance_deg: float = Field(
+        10.0, gt=0, lt=90, description="How far the view may be from expected_tilt_deg and _azimuth_deg."
+    )
 
     @model_validator(mode="after")
     def _sized(self) -> FitParams:
         if self.expected_radius_um is not None and self.model == "line":
             raise ValueError("expected_radius_um is for a circle or an ellipse, not a line")
+        if self.model != "ellipse":
+            for name in ("expected_tilt_deg", "expected_azimuth_deg"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"{name} is for an ellipse (a circle seen obliquely), not a {self.model}")
+        if self.expected_azimuth_deg is not None and self.expected_tilt_deg is None:
+            raise ValueError("expected_azimuth_deg needs expected_tilt_deg (the view it belongs to)")
         return self
+
+    def axis_ratio_range(self) -> tuple[float, float] | None:
+        """The ellipse's b/a allowed by the expected tilt: cos of the tilt +- its tolerance, widened by
+        ``RATIO_SLACK`` for the fit's own scatter (a near-frontal circle is not fitted as exactly round)."""
+        if self.expected_tilt_deg is None:
+            return None
+        lo = min(self.expected_tilt_deg + self.tilt_tolerance_deg, 90.0)
+        hi = max(self.expected_tilt_deg - self.tilt_tolerance_deg, 0.0)
+        return (
+            max(math.cos(math.radians(lo)) - RATIO_SLACK, 0.0),
+            min(math.cos(math.radians(hi)) + RATIO_SLACK, 1.0),
+        )
+
+
+RATIO_SLACK = 0.03
+"""Added to the axis-ratio range on both sides: about 4 sigma of a 20 um rim's fitted b/a."""
+
+AZIMUTH_FROM_TILT_DEG = 2.0
+"""The azimuth is checked only when the expected tilt is this many tolerances or more: nearer the
+frontal view the minor axis's direction is not defined by the shape."""
 
 
 class FitOutputs(Model):
@@ -115,7 +162,10 @@ def fit(ctx: StepContext, params: FitParams) -> FitOutputs:
         if params.camera:
             ctx.log.circle(params.camera, label, (center[0], center[1]), radius_px)
     elif params.model == "ellipse":
-        e = fit_ellipse(q, ransac_threshold=thr, major_half_axis_range=size)
+        e = fit_ellipse(
+            q, ransac_threshold=thr, major_half_axis_range=size, axis_ratio_range=params.axis_ratio_range()
+        )
+        _check_azimuth(e, params, label)
         center = np.array(e.center) / scale
         res, inl, sig = (
             e.residuals,
@@ -160,6 +210,23 @@ def fit(ctx: StepContext, params: FitParams) -> FitOutputs:
             for k in ("radius_um", "radius_px", "half_axes_um", "angle_deg", "point_px", "direction_px")
         },
     )
+
+
+def _check_azimuth(e: EllipseFit, params: FitParams, label: str) -> None:
+    """FitError when the ellipse's minor axis is not along the expected image direction of the normal."""
+    tilt, azimuth = params.expected_tilt_deg, params.expected_azimuth_deg
+    if tilt is None or azimuth is None or tilt < AZIMUTH_FROM_TILT_DEG * params.tilt_tolerance_deg:
+        return
+    minor = e.angle_deg + 90.0
+    off = abs((minor - azimuth + 90.0) % 180.0 - 90.0)  # axes are directions modulo 180 deg
+    allowed = params.tilt_tolerance_deg + 3 * e.angle_sigma_deg
+    if off > allowed:
+        a, b = e.half_axes
+        raise FitError(
+            f"ellipse fit {label!r}: half-axes {a:.4g} x {b:.4g}, its minor axis at {minor % 180:.1f} deg, "
+            f"{off:.1f} deg from the expected {azimuth % 180:.1f} deg (allowed {allowed:.1f}): not a circle "
+            "seen from the side expected"
+        )
 
 
 @hookimpl

@@ -151,6 +151,15 @@ class PredictParams(Model):
 class PredictOutputs(Model):
     focus_um: float = Field(description="Stage position that focuses on the point, um.")
     depth_um: float = Field(description="Its depth behind the reference point along the optical axis, um.")
+    tilt_deg: float = Field(
+        description="The angle between the line of sight and the direction from the reference point to the "
+        "point: how obliquely a circle centred there and normal to that direction (a hole's rim on a "
+        "sphere) is seen; its ellipse has b/a = cos(tilt)."
+    )
+    azimuth_deg: float = Field(
+        description="The image direction of that direction, from +u towards +v (in micrometres): where a "
+        "rim's minor axis lies."
+    )
 
 
 @step("predict_focus", params=PredictParams, outputs=PredictOutputs)
@@ -168,7 +177,9 @@ def predict_focus(ctx: StepContext, params: PredictParams) -> PredictOutputs:
     cam = camera_model(ctx, params.calibration)
     if params.vector is not None:
         v = np.asarray(params.vector, dtype=float)
-        depth = params.distance_um * float(cam.a @ (v / np.linalg.norm(v)))
+        v = v / np.linalg.norm(v)
+        depth = params.distance_um * float(cam.a @ v)
+        across = (float(cam.n @ v), float(cam.o @ v))
     else:
         point = params.point_px or (0.0, 0.0)  # the validator made sure both are given
         w = cam.image_to_world(np.subtract(point, params.reference_px or (0.0, 0.0)))
@@ -179,7 +190,16 @@ def predict_focus(ctx: StepContext, params: PredictParams) -> PredictOutputs:
                 f"{params.distance_um:g}: it cannot be on that sphere"
             )
         depth = math.sqrt(params.distance_um**2 - rho**2) * (1.0 if params.side == "far" else -1.0)
-    return PredictOutputs(focus_um=params.reference_um + depth, depth_um=depth)
+        kx, ky = cam.scale_um_per_px
+        du, dv = np.subtract(point, params.reference_px or (0.0, 0.0))
+        across = (float(kx * du), float(ky * dv))
+    tilt = math.degrees(math.acos(min(abs(depth) / params.distance_um, 1.0)))
+    return PredictOutputs(
+        focus_um=params.reference_um + depth,
+        depth_um=depth,
+        tilt_deg=tilt,
+        azimuth_deg=math.degrees(math.atan2(across[1], across[0])),
+    )
 
 
 def _vec(v: object) -> Vec3:

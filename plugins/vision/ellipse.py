@@ -147,10 +147,15 @@ def _ellipse_residuals(q: F64, params: F64) -> tuple[F64, F64] | None:
 
 
 def _ransac_ellipse(
-    q: F64, thr: float, iterations: int, seed: int, major: tuple[float, float] | None = None
+    q: F64,
+    thr: float,
+    iterations: int,
+    seed: int,
+    major: tuple[float, float] | None = None,
+    ratio: tuple[float, float] | None = None,
 ) -> NDArray[np.bool_]:
     """Inliers of the best 5-point conic that is an ellipse (with its major half-axis in ``major``,
-    in ``q``'s units, if given), by Sampson distance."""
+    in ``q``'s units, and its axis ratio ``b / a`` in ``ratio``, if given), by Sampson distance."""
     idx = distinct_samples(np.random.default_rng(seed), len(q), 5, iterations)
     s = q[idx]
     rows = np.stack([s[..., 0] ** 2, s[..., 0] * s[..., 1], s[..., 1] ** 2, s[..., 0], s[..., 1]], axis=-1)
@@ -161,17 +166,20 @@ def _ransac_ellipse(
     val = a * x * x + b * x * y + c * y * y + d * x + e * y + f  # Sampson distances, (H, N)
     grad = np.hypot(2 * a * x + b * y + d, b * x + 2 * c * y + e)
     good = (4 * a * c - b * b > 0) & np.all(grad > 0, axis=1, keepdims=True)
-    if major is not None:
-        good &= _major_in(conics, major)[:, None]
+    if major is not None or ratio is not None:
+        good &= _shape_in(conics, major, ratio)[:, None]
     res = np.where(good, val / np.where(grad > 0, grad, 1.0), np.inf)
     best: NDArray[np.bool_] = np.abs(res[consensus(res, thr)]) < thr
     return best
 
 
-def _major_in(conics: F64, major: tuple[float, float]) -> NDArray[np.bool_]:
-    """For ``(H, 6)`` conics, whether each is an ellipse with its major half-axis in ``major``:
-    about its centre ``x0`` the conic is ``x^T M x = -F'``, half-axes ``sqrt(-F' / lambda_i(M))``
-    (a conic and its negative are one curve: each is signed so that ``M`` is positive first)."""
+def _shape_in(
+    conics: F64, major: tuple[float, float] | None, ratio: tuple[float, float] | None
+) -> NDArray[np.bool_]:
+    """For ``(H, 6)`` conics, whether each is an ellipse with its major half-axis in ``major`` and
+    its axis ratio (minor / major) in ``ratio`` (either ``None``: not checked): about its centre
+    ``x0`` the conic is ``x^T M x = -F'``, half-axes ``sqrt(-F' / lambda_i(M))`` (a conic and its
+    negative are one curve: each is signed so that ``M`` is positive first)."""
     a, b, c, d, e, f = (conics * np.where(conics[:, :1] + conics[:, 2:3] < 0, -1.0, 1.0)).T  # M positive
     det = a * c - b * b / 4
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -181,7 +189,12 @@ def _major_in(conics: F64, major: tuple[float, float]) -> NDArray[np.bool_]:
         mean, half_gap = (a + c) / 2, np.hypot((a - c) / 2, b / 2)
         smallest = mean - half_gap  # the smaller eigenvalue of M: along the major axis
         semi = np.sqrt(-g / smallest)
-    ok: NDArray[np.bool_] = (det > 0) & np.isfinite(semi) & (semi >= major[0]) & (semi <= major[1])
+        aspect = np.sqrt(smallest / (mean + half_gap))  # b / a = sqrt(lambda_min / lambda_max)
+    ok: NDArray[np.bool_] = (det > 0) & np.isfinite(semi)
+    if major is not None:
+        ok &= (semi >= major[0]) & (semi <= major[1])
+    if ratio is not None:
+        ok &= (aspect >= ratio[0]) & (aspect <= ratio[1])
     return ok
 
 
@@ -251,6 +264,7 @@ def fit_ellipse(
     seed: int = 0,
     min_inlier_fraction: float = 0.2,
     major_half_axis_range: tuple[float, float] | None = None,
+    axis_ratio_range: tuple[float, float] | None = None,
 ) -> EllipseFit:
     """Fit an ellipse to ``(N, 2)`` points, ``N >= 5``.
 
@@ -263,6 +277,10 @@ def fit_ellipse(
     seen from any side is an ellipse whose major half-axis is its radius; RANSAC then draws only
     ellipses of that size (four times ``ransac_iterations`` of them: most samples are dropped),
     and a fitted one outside it is a FitError saying what was fitted.
+
+    ``axis_ratio_range`` ``(lo, hi)``: what is known of the view. A circle whose normal is
+    ``tilt`` from the line of sight is seen foreshortened to ``b / a = cos(tilt)``; RANSAC then
+    draws only ellipses of such a shape, and a fitted one of another is a FitError.
     """
     p = as_points(points, 5, "ellipse")
     q, mean, scale = normalise(p, "ellipse")
@@ -280,8 +298,9 @@ def fit_ellipse(
             )
         )
         # with a known size most 5-point samples give another size and are dropped: draw 4x more
-        draws = ransac_iterations if major is None else 4 * ransac_iterations
-        inliers = _ransac_ellipse(q, thr, draws, seed, major)
+        known = major is not None or axis_ratio_range is not None
+        draws = 4 * ransac_iterations if known else ransac_iterations
+        inliers = _ransac_ellipse(q, thr, draws, seed, major, axis_ratio_range)
         for _ in range(2):
             check_inliers(inliers, 5, min_inlier_fraction, "ellipse")
             params, _ = _fit_ellipse_once(q[inliers], method)
@@ -307,6 +326,13 @@ def fit_ellipse(
             f"ellipse fit: half-axes {scale * a:.4g} x {scale * b:.4g} at ({mean[0] + scale * cx:.4g}, "
             f"{mean[1] + scale * cy:.4g}), the major one outside the expected {major_half_axis_range[0]:.4g} "
             f".. {major_half_axis_range[1]:.4g} ({int(inliers.sum())} of {len(q)} points): not the ring expected"
+        )
+    if axis_ratio_range is not None and not axis_ratio_range[0] <= b / a <= axis_ratio_range[1]:
+        raise FitError(
+            f"ellipse fit: half-axes {scale * a:.4g} x {scale * b:.4g} at ({mean[0] + scale * cx:.4g}, "
+            f"{mean[1] + scale * cy:.4g}), axis ratio {b / a:.3f} outside the expected "
+            f"{axis_ratio_range[0]:.3f} .. {axis_ratio_range[1]:.3f} ({int(inliers.sum())} of {len(q)} "
+            "points): not a circle seen from the side expected"
         )
     angle = math.degrees(th) % 180.0
     angle = angle - 180.0 if angle > 90.0 else angle
