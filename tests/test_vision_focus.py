@@ -316,3 +316,25 @@ def test_search_on_rendered_frames_of_the_simulated_bench() -> None:
     print("peak/min contrast over +-60 um:", {m: round(c, 3) for m, c in contrast.items()})
     assert contrast["tenengrad"] > 4 and contrast["brenner"] > 2
     assert contrast["laplacian_variance"] < 1.1
+
+
+@pytest.mark.parametrize("noise", [0.01, 0.03])
+def test_the_stated_sigma_covers_the_error_as_a_1_sigma_should(noise: float) -> None:
+    """Over 100 searches of 8 frames on a noisy curve, about 68 % end within their stated 1-sigma
+    of the true peak (the Jacobian's own sigma, from 3-4 degrees of freedom, covered 53-61 %),
+    and the median |error| / sigma is about the normal law's 0.674."""
+    ratios = []
+    for seed in range(100):
+        rng = np.random.default_rng(seed)
+        z0 = float(rng.uniform(-8, 8))
+
+        def at(z: float, z0: float = z0, rng: np.random.Generator = rng) -> float:
+            return (1.0 / math.sqrt(1.0 + ((z - z0) / 3.0) ** 2) + 0.2) * (1 + noise * float(rng.normal()))
+
+        result = search_focus(at, 0.0, 30.0, tolerance_um=0.35, max_frames=8)
+        assert result.peak_fit in MODELS and math.isfinite(result.sigma_um)
+        ratios.append(abs(result.best_um - z0) / result.sigma_um)
+    within, median = float(np.mean(np.array(ratios) < 1.0)), float(np.median(ratios))
+    print(f"noise {noise:.0%}: {within:.2f} within 1 sigma, median |error| / sigma {median:.2f}")
+    assert 0.6 <= within <= 0.8
+    assert 0.5 <= median <= 0.8

@@ -51,6 +51,8 @@ level says the better fit is not chance: with few degrees of freedom a fifth par
 RISE_NOISE = 0.03
 """Beside the best frame, a frame at most 3 % above a lower one nearer the peak is still on the
 peak's slope (noise on a flat top); a larger rise is the foot of another peak."""
+ONE_SIGMA_QUANTILE = 0.841344746068543
+"""The normal law's quantile at +1 sigma: the upper end of the central 68.3 % interval."""
 FLAT_RISE = 0.15
 """A curve whose best frame is less than 15 % above its worst has no peak worth trusting."""
 
@@ -178,6 +180,22 @@ class _ModelFit:
     rms: float  # relative RMS residual
     n: int  # samples fitted
     p: float = 0.0  # half-width of the flat top (the plateau variant of the edge model; 0: none)
+    dof: int = 0  # degrees of freedom of the fit's residuals
+
+    @property
+    def sigma(self) -> float:
+        """The 1-sigma to state for ``z0``: the Jacobian's ``sigma_z0`` widened for the few degrees
+        of freedom a search stops with. The noise level is itself estimated from ``dof``
+        residuals, so the error follows Student's t, not a normal law: the factor makes 1 sigma
+        the t's central 68.3 % interval, as it is of a normal law (1.14 at 4 degrees, 1.32 at 2,
+        1.005 at 100). With the Jacobian's sigma alone, only 53-61 % of searches on noisy curves
+        ended within 1 sigma of the peak. (The search itself stops on ``sigma_z0``: where its
+        next frames would add little.)"""
+        from scipy.special import stdtrit  # Student's t quantile
+
+        if self.dof < 1 or not math.isfinite(self.sigma_z0):
+            return math.inf
+        return self.sigma_z0 * float(stdtrit(self.dof, ONE_SIGMA_QUANTILE))
 
     @property
     def reach(self) -> float:
@@ -287,7 +305,7 @@ def _fit_edge_model(
         sigma = math.inf
     rms = math.sqrt(float(res @ res) / len(z))
     p = math.exp(float(q[4])) if len(q) == 5 else 0.0
-    return _ModelFit(float(q[0]), math.exp(float(q[1])), float(q[2]), float(q[3]), sigma, rms, len(z), p)
+    return _ModelFit(float(q[0]), math.exp(float(q[1])), float(q[2]), float(q[3]), sigma, rms, len(z), p, dof)
 
 
 def _plateau_preferred(edge: _ModelFit, flat: _ModelFit) -> bool:
@@ -348,7 +366,9 @@ def _fit_even_model(z: F64, t: F64, lo: float, hi: float) -> _ModelFit | None:
     # with the c's profiled out, var(z0) = s2 / |J|^2 (J taken along the profile)
     sigma = math.sqrt(s2 / float(jac @ jac)) if float(jac @ jac) > 0 and math.isfinite(s2) else math.inf
     half = float(np.ptp(z)) / 4  # a width for the search's next steps: a quarter of the upper part
-    return _ModelFit(float(z0), max(half, 1e-6), float(c[0]), 0.0, sigma, math.sqrt(cost / len(z)), len(z))
+    return _ModelFit(
+        float(z0), max(half, 1e-6), float(c[0]), 0.0, sigma, math.sqrt(cost / len(z)), len(z), dof=dof
+    )
 
 
 def _parabola_log(z: F64, t: F64, i: int) -> float | None:
@@ -549,15 +569,13 @@ def _result(
             f"the edge model was rejected, {how} estimate {end:.2f} um from the end of the range "
             "(near the end, the peak may lie outside it)"
         )
-    elif fit is not None and fit.sigma_z0 > tol:
-        message = (
-            f"the peak is uncertain to {fit.sigma_z0:.2f} um (1 sigma), more than the tolerance {tol} um"
-        )
+    elif fit is not None and fit.sigma > tol:
+        message = f"the peak is uncertain to {fit.sigma:.2f} um (1 sigma), more than the tolerance {tol} um"
     return FocusSearch(
         best_um=best,
         samples=tuple(samples),
         peak_fit=how,
         converged=not message,
         message=message,
-        sigma_um=fit.sigma_z0 if fit is not None else math.inf,
+        sigma_um=fit.sigma if fit is not None else math.inf,
     )
