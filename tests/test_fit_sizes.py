@@ -97,7 +97,9 @@ def test_a_rim_seen_as_expected_passes(registry, tilt: float, azimuth: float) ->
     10 cos(tilt), the major axis across that direction."""
     b = 10.0 * math.cos(math.radians(tilt))
     pts = _ellipse_points((5.0, 7.0), 10.0, b, azimuth + 90.0, 150, np.random.default_rng(4))
-    out = _fit_step(registry, pts, expected_radius_um=10, expected_tilt_deg=tilt, expected_azimuth_deg=azimuth)
+    out = _fit_step(
+        registry, pts, expected_radius_um=10, expected_tilt_deg=tilt, expected_azimuth_deg=azimuth
+    )
     assert out["half_axes_um"][1] == pytest.approx(b, abs=0.05)  # type: ignore[index]
 
 

@@ -77,7 +77,9 @@ class FitParams(Model):
         if self.model != "ellipse":
             for name in ("expected_tilt_deg", "expected_azimuth_deg"):
                 if getattr(self, name) is not None:
-                    raise ValueError(f"{name} is for an ellipse (a circle seen obliquely), not a {self.model}")
+                    raise ValueError(
+                        f"{name} is for an ellipse (a circle seen obliquely), not a {self.model}"
+                    )
         if self.expected_azimuth_deg is not None and self.expected_tilt_deg is None:
             raise ValueError("expected_azimuth_deg needs expected_tilt_deg (the view it belongs to)")
         return self
