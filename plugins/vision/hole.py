@@ -7,8 +7,8 @@ the projected rim circle, whose centre is the image of the hole centre A. Nearby
 lies the line of the bore's bottom edge, displaced along the hole's projected axis.
 
 :func:`find_hole_rim` takes frames of one camera at several focus positions around the hole
-(a focus stack) and returns, for each of a fan of rays from the hole's centre, the rim line's
-centre in the frame where that part of the rim is sharpest:
+(a focus stack) and returns, for each of a fan of points around the rim, the rim line's
+centre in the frame where that part of the rim is in focus:
 
 1. *Rough position*: in the stack's sharpest frame (or the one given), the hole is the largest
    compact dark structure inside the search region (a difference of Gaussians, thresholded at
@@ -16,9 +16,12 @@ centre in the frame where that part of the rim is sharpest:
 2. *First pass*: along each ray the darkest point over all frames is the rim, not the bottom
    line (the rim is about twice as dark); an ellipse through those points (robust: points far
    from a first fit are dropped) gives a centre within a pixel or two.
-3. *Refinement*, twice: rays from the fitted centre, searched only within 1.2 um of the fitted
-   ellipse; per ray the frame with the deepest line is kept and the line's centre found by a
-   parabola through the samples within 0.4 um of its darkest sample.
+3. *Refinement*, three times (within 2.5, 1.5, then 1 um of the fitted ellipse): profiles
+   across the ellipse along its normals, at even steps of its parametric angle (rays from the
+   centre would cross a flat ellipse obliquely, and miss the ends of its major axis, which fix
+   the centre along that axis); per profile the frame in which that part of the rim is in
+   focus (:func:`_frame_per_ray`: the rim's depth is linear along its minor axis) and the line's
+   centre fitted there (:func:`fit_line_profiles`).
 
 Geometry is done in micrometres (``x = u k_x``, ``y = v k_y``), where the rim is the projection
 of a circle. Points are returned in pixels ``(u, v)``.
@@ -244,17 +247,21 @@ def _rim_at(
     cand, weight = _candidates(offsets, best, centre, direction, inside)
     away = None if within is None else np.array([within[0][0] * kx, within[0][1] * ky]) - origin
     ellipse = _pick_rim(cand, weight, r_um, away)
-    for window in (1.5, 1.0):
-        centre = np.array(ellipse[0], dtype=float)
-        s_expect = _ellipse_radius(ellipse, theta)
+    # The first pass may take the bore's bottom edge for the part of the rim that is sharp in no
+    # frame (it lies 1-3 um off the rim's deep end at 65-75 deg): the first refinement looks
+    # 2.5 um either side, in the frames where the rim itself is in focus, and pulls it back.
+    phi = theta  # the same even steps, now of the ellipse's parametric angle
+    for window in (2.5, 1.5, 1.0):
+        on, normal = _ellipse_normals(ellipse, phi)
         offsets = np.arange(-window - 1.0, window + 1.0 + 1e-9, 0.05)
-        fan = Rays(centre + direction * s_expect[:, None], direction, offsets, (kx, ky))
+        fan = Rays(on, normal, offsets, (kx, ky))
         stack, inside = _sample_stack(imgs, fan)
         depth = _line_depth(stack, 30)
         core = np.abs(offsets) <= window
-        k_frame = np.argmax(np.where(core, depth, -np.inf).max(axis=2), axis=0)
+        per_frame = np.where(core, depth, -np.inf).max(axis=2)
+        k_frame = _frame_per_ray(per_frame, np.sin(phi), inside)
         prof = stack[k_frame, np.arange(rays)]
-        contrast = np.where(core, depth[k_frame, np.arange(rays)], -np.inf).max(axis=1)
+        contrast = per_frame[k_frame, np.arange(rays)]
         s_fit = fit_line_profiles(offsets, prof, offsets[np.argmin(np.where(core, prof, np.inf), axis=1)])
         good = (
             inside
@@ -262,7 +269,7 @@ def _rim_at(
             & (contrast > 0.05)
             & (np.abs(np.nan_to_num(s_fit, nan=9.0)) <= window)
         )
-        pts_um = centre + direction * (s_expect + np.nan_to_num(s_fit))[:, None]
+        pts_um = on + normal * np.nan_to_num(s_fit)[:, None]
         if np.count_nonzero(good) < 12:
             raise MeasurementError(
                 f"hole: only {int(np.count_nonzero(good))} of {rays} rays found the rim line; "
@@ -294,6 +301,38 @@ def _rim_at(
         angle,
         rays,
     )
+
+
+def _frame_per_ray(contrast: F64, minor: F64, usable: NDArray[np.bool_]) -> NDArray[np.intp]:
+    """The frame each ray takes its rim point from, given the line's depth ``contrast`` ``(K, R)``
+    in each frame along each ray and the ray's rim point's coordinate ``minor`` ``(R,)`` along the
+    ellipse's minor axis (-1 .. 1, in units of the minor half-axis).
+
+    The rim is a circle: the depth of its points is linear in ``minor``, so each frame is sharp
+    on one stretch of ``minor`` around where its focal plane cuts the rim, and the stretches of
+    the frames follow each other in focus order. Where a ray's rim lies beyond every frame's
+    focus (the rim reaches past the stack) the rim is blurred in all of them, and the frame that
+    shows the darkest line there may show another line sharp (the bore's bottom edge, a
+    micrometre or two off the rim when the hole is seen at 65 deg or more): taking it biases the
+    rim point towards that line and hides that the stack is short. So where each frame is sharp
+    is read from the rays sharp somewhere (a line at least 60 % as dark as the rim's line at its
+    darkest, the 90th percentile over the rays), and every ray takes the frame sharp nearest to
+    it along ``minor``: beyond the stack, its end frame."""
+    k: NDArray[np.intp] = np.argmax(contrast, axis=0)
+    best = contrast[k, np.arange(contrast.shape[1])]
+    ok = usable & np.isfinite(best)
+    if not ok.any():
+        return k
+    sharp = ok & (best >= 0.6 * float(np.percentile(best[ok], 90)))
+    where = np.full(len(contrast), np.nan)
+    for j in range(len(contrast)):
+        won = sharp & (k == j)
+        if np.count_nonzero(won) >= 3:
+            where[j] = float(np.median(minor[won]))
+    if np.count_nonzero(np.isfinite(where)) < 2:
+        return k
+    gap = np.abs(minor[None, :] - np.where(np.isfinite(where), where, np.inf)[:, None])
+    return np.asarray(np.argmin(gap, axis=0), dtype=np.intp)
 
 
 def fit_line_profiles(s: F64, profiles: F64, s_start: F64, iterations: int = 6, half_width: int = 24) -> F64:
@@ -464,6 +503,18 @@ def _ellipse_radius(e: Ellipse, theta: F64) -> F64:
     _, (a, b), angle = e
     t = theta - math.radians(angle)
     return np.asarray(a * b / np.sqrt((b * np.cos(t)) ** 2 + (a * np.sin(t)) ** 2), dtype=float)
+
+
+def _ellipse_normals(e: Ellipse, phi: F64) -> tuple[F64, F64]:
+    """Points ``(N, 2)`` of the ellipse at parametric angles ``phi`` (rad; ``sin(phi)`` is the
+    minor-axis coordinate in units of the minor half-axis) and the outward unit normals there."""
+    (cx, cy), (a, b), angle = e
+    ca, sa = math.cos(math.radians(angle)), math.sin(math.radians(angle))
+    major, minor = np.array([ca, sa]), np.array([-sa, ca])
+    c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    on = np.array([cx, cy]) + a * c * major + b * s * minor
+    normal = c / a * major + s / max(b, 1e-6) * minor
+    return on, normal / np.linalg.norm(normal, axis=1, keepdims=True)
 
 
 def _ellipse_residual(e: Ellipse, pts: F64) -> F64:
