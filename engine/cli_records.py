@@ -160,7 +160,10 @@ def cmd_repair(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report.as_json()))
         return EXIT_OK
-    print(f"{run_dir}: marked killed")
+    if report.status == "killed":
+        print(f"{run_dir}: marked killed")
+    else:
+        print(f"{run_dir}: its summary rebuilt; the run had finished ({report.status})")
     running = f"; it was running step {report.running!r}" if report.running else ""
     print(f"  {report.events} events kept, {report.steps_finished} step executions finished{running}")
     print(f"  {report.frames} frames kept; recording: {report.recording}")

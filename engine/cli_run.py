@@ -119,7 +119,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     result = runner.run()
     s = result.summary
     if args.json:
-        keys = ("run_dir", "status", "outputs", "steps", "truth", "error")
+        keys = ("run_dir", "status", "outputs", "steps", "truth", "error", "record_error")
         out = {k: s[k] for k in keys if k in s}
         print(json.dumps(out | ({"plan": runner.plan} if args.plan else {})))
     else:
@@ -128,6 +128,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
             print(format_plan(runner.plan))
         print_result(s, sys.stdout)
+    if s.get("record_error"):  # the result above is whole; the record on disk is not
+        print(f"error: {s['record_error']}", file=sys.stderr)
+        return EXIT_FAILED
     return {"succeeded": EXIT_OK, "aborted": EXIT_ABORTED}.get(result.status, EXIT_FAILED)
 
 

@@ -7,6 +7,8 @@ never a traceback. Recipe errors carry a source location and live in
 
 from __future__ import annotations
 
+import errno
+
 
 class MicroalignError(Exception):
     """Root of every error microalign raises on purpose."""
@@ -54,3 +56,20 @@ class StepTimeout(MicroalignError):
 
 class RunAborted(MicroalignError):
     """The run was aborted by the operator (SIGINT) or a controller."""
+
+
+class RecordUnwritable(MicroalignError):
+    """The run record (or a file a plugin keeps in it) cannot be written: a full disk, a quota, a
+    read-only or vanished file system. The run stops; its devices are stopped all the same."""
+
+
+NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+"""Write errors that say the disk (or the user's quota) is full."""
+
+
+def write_failure(exc: OSError) -> str:
+    """What a failed write says to a user: the file, the system's reason, and a hint when full."""
+    where = f" {exc.filename}" if exc.filename else ""
+    reason = exc.strerror or str(exc)
+    hint = " (the disk is full: free some space)" if exc.errno in NO_SPACE_ERRNOS else ""
+    return f"cannot write{where}: {reason}{hint}"

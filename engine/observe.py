@@ -12,6 +12,7 @@ from typing import Any
 
 import pluggy
 
+from microalign.engine.errors import NO_SPACE_ERRNOS
 from microalign.engine.run import ControlEvent, RunInfo, StepInfo, StepResult
 from microalign.engine.values import GrabbedFrame, LoggedValue
 
@@ -41,6 +42,7 @@ class Observers:
                 (i.plugin_name, i.function, tuple(i.argnames)) for i in reversed(caller.get_hookimpls())
             ]
         self._detached: set[str] = set()
+        self.unwritable: OSError | None = None  # an observer's write that found the disk full
         self._on_error = on_error or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
 
     def _call(self, hook: str, kwargs: dict[str, Any]) -> None:
@@ -49,7 +51,9 @@ class Observers:
                 continue
             try:
                 fn(*[kwargs[a] for a in argnames])
-            except Exception as exc:  # an observer must never end the run
+            except Exception as exc:  # an observer must never end the run (a full disk ends it)
+                if isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS and self.unwritable is None:
+                    self.unwritable = exc
                 self._detached.add(plugin)
                 self._on_error(
                     f"observer {plugin!r} failed in {hook} ({type(exc).__name__}: {exc}); "

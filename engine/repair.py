@@ -27,7 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from microalign.engine import expr
-from microalign.engine.errors import MicroalignError
+from microalign.engine.errors import MicroalignError, write_failure
+from microalign.engine.record import RESERVE_NAME
 from microalign.engine.viewer import rerun_executable
 
 __all__ = ["Repair", "repair_run"]
@@ -44,6 +45,7 @@ class Repair:
     frames: int = 0
     actions: list[str] = field(default_factory=list)
     recording: str = "absent"
+    status: str = "killed"  # the status the record ends with
 
     def as_json(self) -> dict[str, Any]:
         return {
@@ -54,6 +56,7 @@ class Repair:
             "frames": self.frames,
             "recording": self.recording,
             "actions": self.actions,
+            "status": self.status,
         }
 
 
@@ -147,7 +150,17 @@ def _rrd(run_dir: Path, report: Repair) -> None:
 
 
 def repair_run(run_dir: Path, *, force: bool = False) -> Repair:
-    """Make a killed run's record whole and mark it ``killed`` (see the module's docstring)."""
+    """Make a killed run's record whole and mark it ``killed`` (see the module's docstring); or
+    a finished run's whose summary could not be written (a full disk), with its true status."""
+    try:
+        return _repair(run_dir, force)
+    except OSError as exc:
+        raise MicroalignError(
+            f"{run_dir}: cannot repair: {write_failure(exc)}; nothing was lost, run repair again"
+        ) from None
+
+
+def _repair(run_dir: Path, force: bool) -> Repair:
     events_path = run_dir / "events.jsonl"
     if not events_path.is_file():
         raise MicroalignError(f"{run_dir}: not a run folder (no events.jsonl)")
@@ -170,6 +183,7 @@ def repair_run(run_dir: Path, *, force: bool = False) -> Repair:
     running: dict[int, str] = {}
     executed = 0
     last_error: dict[str, Any] | None = None
+    finished: dict[str, Any] | None = None
     for e in events:
         kind = e.get("event")
         if kind == "step_started":
@@ -188,12 +202,18 @@ def repair_run(run_dir: Path, *, force: bool = False) -> Repair:
         elif kind == "repeat_finished" and e.get("id"):
             steps[e["id"]] = {"iterations": e.get("iterations"), "converged": e.get("converged")}
         elif kind == "run_finished":
-            raise MicroalignError(
-                f"{run_dir}: the run finished ({e.get('status')}) but has no summary.json; not a kill"
-            )
+            if e.get("summary_written") is not False:
+                raise MicroalignError(
+                    f"{run_dir}: the run finished ({e.get('status')}) but has no summary.json; not a kill"
+                )
+            finished = e  # its summary could not be written (a full disk): rebuilt with its status
     report.running = next(iter(running.values()), None)
     where = f" during step {report.running!r}" if report.running else ""
     message = f"the run's process ended without finishing (killed?){where}"
+    for leftover in (RESERVE_NAME, "control.sock", "summary.json.tmp"):
+        if (run_dir / leftover).exists():
+            (run_dir / leftover).unlink()
+            report.actions.append(f"{leftover}, left by the run, removed")
     frames = run_dir / "frames" / "frames.jsonl"
     if frames.is_file():
         good, torn_frames = _split_torn(frames, run_dir / "frames" / "frames.torn")
@@ -208,7 +228,7 @@ def repair_run(run_dir: Path, *, force: bool = False) -> Repair:
         "recipe_file": created.get("file"),
         "recipe_dir": created.get("recipe_dir"),
         "run_dir": str(run_dir),
-        "status": "killed",
+        "status": finished.get("status", "failed") if finished else "killed",
         "dry_run": bool(created.get("dry_run", False)),
         "emulated": bool(created.get("emulated", False)),
         "started_wall": created.get("started_wall"),
@@ -224,11 +244,33 @@ def repair_run(run_dir: Path, *, force: bool = False) -> Repair:
         "device_problems": [],
         "repaired": report.as_json(),
     }
+    if finished is not None:
+        report.status = str(summary["status"])
+        summary["repaired"] = report.as_json()
+        summary["error"] = finished.get("error")
+        summary["record_incomplete"] = (
+            "the summary was rebuilt from the events: it was not written at the end"
+        )
     if last_error is not None:
         summary["last_step_error"] = last_error
+    if finished is not None:
+        report.actions.append(
+            f"summary.json rebuilt from the events; the run finished ({summary['status']}) but its "
+            "summary had not been written"
+        )
+    else:
+        report.actions.append("summary.json rebuilt from the events; the run marked killed")
+    # repair.json first and summary.json (atomically) next: the summary is what says "repaired"
+    _write(run_dir / "repair.json", json.dumps(report.as_json(), indent=2) + "\n")
     tmp = run_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8")
-    os.replace(tmp, summary_path)
+    try:
+        _write(tmp, json.dumps(summary, indent=2, default=str) + "\n")
+        os.replace(tmp, summary_path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+    if finished is not None:
+        return report
     with events_path.open("a", encoding="utf-8") as f:
         last_t = events[-1].get("t_s", 0.0) if events else 0.0
         f.write(
@@ -243,6 +285,12 @@ def repair_run(run_dir: Path, *, force: bool = False) -> Repair:
             )
             + "\n"
         )
-    report.actions.append("summary.json rebuilt from the events; the run marked killed")
-    (run_dir / "repair.json").write_text(json.dumps(report.as_json(), indent=2) + "\n", encoding="utf-8")
     return report
+
+
+def _write(path: Path, text: str) -> None:
+    """``path.write_text`` whose failure names the file (a failed write() alone does not)."""
+    try:
+        path.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, exc.filename or str(path)) from None

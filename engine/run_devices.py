@@ -233,9 +233,12 @@ class RunDevices:
                         getattr(dev, action)()
                     except Exception as exc:  # every device must get stop() and close()
                         problems.append(f"{name}.{action}(): {type(exc).__name__}: {exc}")
-                self.record.event(
-                    "device_closed", device=name, **({"backing": True} if group is self.backing else {})
-                )
+                try:  # nor may any device's stop depend on the record being writable
+                    self.record.event(
+                        "device_closed", device=name, **({"backing": True} if group is self.backing else {})
+                    )
+                except Exception as exc:
+                    problems.append(f"recording that {name} closed: {type(exc).__name__}: {exc}")
         for close in reversed(self.closers):
             try:
                 close()

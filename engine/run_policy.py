@@ -16,7 +16,16 @@ from microalign.engine.compiled import Compiled, CompiledRepeat, CompiledStep
 from microalign.engine.context import Answer
 from microalign.engine.control import RunControl
 from microalign.engine.diagnostics import RecipeError
-from microalign.engine.errors import DeviceError, MeasurementError, MicroalignError, RunAborted, StepTimeout
+from microalign.engine.errors import (
+    NO_SPACE_ERRNOS,
+    DeviceError,
+    MeasurementError,
+    MicroalignError,
+    RecordUnwritable,
+    RunAborted,
+    StepTimeout,
+    write_failure,
+)
 from microalign.engine.observe import Observers
 from microalign.engine.protocols import FocusStage, GroundTruth, Manipulator, Platform
 from microalign.engine.record import RunRecord, jsonable
@@ -61,6 +70,8 @@ class RunPolicy:
             )
         elif isinstance(exc, StepTimeout):
             status, message = "timeout", f"step {step.id!r} ran over its timeout_s={step.timeout_s}"
+        elif isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS:
+            message = f"step {step.id!r} ({step.kind.name}): {write_failure(exc)}"
         elif isinstance(exc, (DeviceError, MeasurementError, RecipeError, MicroalignError)):
             text = str(exc)
             own = f"step {step.id!r}: "  # the context's own errors name the step already
@@ -285,5 +296,8 @@ def _error_kind(exc: BaseException) -> str | None:
 
 
 def _skippable(exc: BaseException) -> bool:
-    """``on_error: skip`` covers failures and timeouts, never an abort."""
-    return not isinstance(exc, (KeyboardInterrupt, RunAborted))
+    """``on_error: skip`` covers failures and timeouts, never an abort nor a record that cannot be
+    written (a run that goes on unrecorded is worse than one that stops)."""
+    if isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS:
+        return False
+    return not isinstance(exc, (KeyboardInterrupt, RunAborted, RecordUnwritable))

@@ -26,7 +26,9 @@ from microalign.engine.errors import (
     DeviceError,
     MicroalignError,
     PluginError,
+    RecordUnwritable,
     RunAborted,
+    write_failure,
 )
 from microalign.engine.located_errors import report_validation, validate_strict
 from microalign.engine.observe import Observers
@@ -343,12 +345,20 @@ class Runner(RunDevices, RunPolicy):
                 result = step.kind.run(ctx, params)
         else:
             result = step.kind.run(ctx, params)
+        self.check_record()
         if not isinstance(result, step.kind.outputs):
             raise PluginError(
                 f"step type {step.kind.name!r} ({step.kind.plugin}) returned "
                 f"{type(result).__name__}, not its Outputs model {step.kind.outputs.__name__}"
             )
         return result
+
+    def check_record(self) -> None:
+        """RecordUnwritable once the record, or an observer keeping files in it (frames, the
+        recording), has found the disk full: the run stops rather than go on unrecorded."""
+        failed = self.record.unwritten or self.obs.unwritable
+        if failed is not None:
+            raise RecordUnwritable(f"the run record: {write_failure(failed)}; the run stops")
 
     def step_done(self, step: CompiledStep, info: StepInfo, result: BaseModel, duration: float) -> None:
         outputs = result.model_dump()
@@ -474,11 +484,33 @@ class Runner(RunDevices, RunPolicy):
         if truth_initial or truth_final:
             summary["truth"] = _merge_truth(truth_initial, truth_final)
         summary = jsonable_object(summary)
-        self.record.write_summary(summary)
+        if self.record.unwritten is not None or self.obs.unwritable is not None:
+            self.record.release_reserve()  # the room kept for this: the events waiting, the summary
+        written = True
+        try:
+            self.record.write_summary(summary)
+        except RecordUnwritable as exc:
+            written = False
+            summary["record_error"] = f"{exc}; once there is room, `microalign repair {self.info.run_dir}`"
         if started:
+            unwritable = self.obs.unwritable
             self.obs.run_finished(self.info, summary)
-        self.record.event("run_finished", status=status, error=self.error)
+            if self.obs.unwritable is not unwritable and self.obs.unwritable is not None:
+                # an observer's files (the frames, the recording) could not all be written
+                summary["record_error"] = (
+                    f"the run record is incomplete: {write_failure(self.obs.unwritable)}"
+                )
+        self.record.event(
+            "run_finished",
+            status=status,
+            error=self.error,
+            **({} if written else {"summary_written": False}),
+            **({"record_error": summary["record_error"]} if summary.get("record_error") else {}),
+        )
         self.record.close()
+        lost = self.record.lost()
+        if lost is not None and "record_error" not in summary:
+            summary["record_error"] = f"the run record is incomplete: {lost}"
         return summary
 
 

@@ -9,7 +9,9 @@ read it, and ``microalign replay RUN_DIR --reexecute`` re-runs a recipe on it.
 PNG encoding costs tens of milliseconds a frame, so a writer thread does it while the run goes
 on; a line is appended to ``frames.jsonl`` (and flushed) only once its PNG is on disk, so a
 crash loses at most the frames still queued, never the consistency of the index. A frame that
-cannot be written (disk full) is reported once and the run goes on.
+cannot be written is reported once and no more are kept; when the disk is full the next frame's
+hook raises the write's own OSError, and the engine stops the run at the end of the step (a run
+that goes on unrecorded is worse than one that stops; its devices are stopped as always).
 """
 
 from __future__ import annotations
@@ -48,17 +50,24 @@ class _Writer:
         self.index = open(self.folder / "frames.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self.queue: queue.Queue[tuple[StepInfo, GrabbedFrame] | None] = queue.Queue(_QUEUE)
         self.failed = False
+        self.error: OSError | None = None  # the write that failed, raised to the engine once
         self.thread = threading.Thread(target=self._work, name=f"frames of {run.run_id}", daemon=True)
         self.thread.start()
 
     def put(self, step: StepInfo, frame: GrabbedFrame) -> None:
+        if self.error is not None:
+            error, self.error = self.error, None
+            raise error
         if not self.failed:
             self.queue.put((step, frame))
 
     def close(self) -> None:
+        """Write what is queued; then raise the write that failed, if one did since the last frame."""
         self.queue.put(_DONE)
         self.thread.join()
         self.index.close()
+        if self.error is not None:
+            raise self.error
 
     def _work(self) -> None:
         import cv2
@@ -81,9 +90,15 @@ class _Writer:
                 image = np.ascontiguousarray(frame.image)
                 if image.dtype not in (np.uint8, np.uint16):
                     raise ValueError(f"a {image.dtype} frame cannot be kept as PNG")
-                ok = cv2.imwrite(str(self.folder / name), image, png)
+                ok, encoded = cv2.imencode(".png", image, png)
                 if not ok:
-                    raise OSError(f"OpenCV could not write {self.folder / name}")
+                    raise ValueError(f"OpenCV could not encode frame {frame.seq} as PNG")
+                path = self.folder / name
+                try:  # written by Python, not OpenCV: a failure says why (errno), and no half file stays
+                    path.write_bytes(encoded.tobytes())
+                except OSError as exc:
+                    path.unlink(missing_ok=True)
+                    raise OSError(exc.errno, exc.strerror, str(path)) from None
                 line = {
                     "seq": frame.seq,
                     "camera": frame.camera,
@@ -98,6 +113,8 @@ class _Writer:
                 self.index.flush()
             except (OSError, ValueError) as exc:
                 self.failed = True
+                if isinstance(exc, OSError):
+                    self.error = exc
                 log.warning(
                     "frames: could not keep frame %d of %s: %s; no more frames are kept",
                     frame.seq,
@@ -141,7 +158,7 @@ def microalign_frame_grabbed(run: RunInfo, step: StepInfo, frame: GrabbedFrame) 
 
 @hookimpl
 def microalign_run_finished(run: RunInfo) -> None:
-    """Write what is queued and close the index."""
+    """Write what is queued and close the index (a frame that could not be written raises)."""
     with _RUNS_LOCK:
         writer = _RUNS.pop(run.run_id, None)
     if writer is not None:
