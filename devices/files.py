@@ -36,6 +36,7 @@ from microalign.engine.errors import DeviceError, DeviceFault, LimitError, Micro
 from microalign.engine.hookspecs import hookimpl
 from microalign.engine.protocols import Frame, Stacking
 from microalign.engine.registry import DeviceRef, device
+from microalign.engine.source import FileRefused, read_limited
 
 __all__ = ["FrameEntry", "FrameSet", "read_frame_set", "replay_devices"]
 
@@ -78,14 +79,35 @@ def _number_or_vector(value: Any) -> bool:
     )
 
 
+MAX_INDEX_BYTES = 64 << 20
+"""``frames.jsonl`` at most (about 200,000 frames)."""
+MAX_HEADER_BYTES = 1 << 20
+"""``devices.json`` at most."""
+MAX_FRAME_BYTES = 256 << 20
+"""One frame's file at most."""
+MAX_FRAME_PIXELS = 64_000_000
+"""One frame's pixels at most (an 8000 x 8000 sensor): a small PNG can ask for gigabytes."""
+_PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _read_small(path: Path, limit: int) -> bytes:
+    """A frame set's file, read whole: FrameSetError for a special file or one over ``limit``."""
+    try:
+        return read_limited(path, limit)
+    except FileRefused as exc:
+        raise FrameSetError(f"{path}: {exc}") from None
+    except OSError as exc:
+        raise FrameSetError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
 def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
     """The entries of ``folder/frames.jsonl`` and the ``devices`` of ``devices.json`` (empty if
     absent); :class:`FrameSetError` names the file, line and field of the first problem."""
     index = folder / "frames.jsonl"
-    if not index.is_file():
+    if not index.exists():
         raise FrameSetError(f"{folder}: not a frame set (no frames.jsonl)")
     entries: list[FrameEntry] = []
-    text = index.read_text(encoding="utf-8", errors="replace").splitlines()
+    text = _read_small(index, MAX_INDEX_BYTES).decode("utf-8", errors="replace").splitlines()
     for n, raw in enumerate(text, 1):
         if not raw.strip():
             continue
@@ -122,9 +144,9 @@ def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
         raise FrameSetError(f"{index}: no frames")
     devices: dict[str, Any] = {}
     header = folder / "devices.json"
-    if header.is_file():
+    if header.exists():
         try:
-            loaded = json.loads(header.read_text(encoding="utf-8"))
+            loaded = json.loads(_read_small(header, MAX_HEADER_BYTES).decode("utf-8", errors="replace"))
         except json.JSONDecodeError as exc:
             raise FrameSetError(f"{header}:{exc.lineno}: not JSON ({exc.msg})") from None
         found = loaded.get("devices", {}) if isinstance(loaded, dict) else None
@@ -440,6 +462,7 @@ class FilesCamera(_FromSet):
                 ctx.name, "open", None, f"the frame set has no camera {self.camera!r} (cameras: {known})"
             )
         self._size: tuple[int, int] | None = None
+        self._kind: tuple[int, int, str] | None = None  # (width, height, dtype) of the frames served
 
     def image_size_px(self) -> tuple[int, int]:
         """``(width, height)`` of the set's frames of this camera."""
@@ -467,19 +490,66 @@ class FilesCamera(_FromSet):
         return Frame(image, entry.t_s, meta)
 
     def _read(self, entry: FrameEntry) -> Any:
+        """The frame's pixels; DeviceFault naming the file and its line when the file is not an
+        image, too large, or not of the size and depth of the set's other frames of this camera."""
         import cv2
+        import numpy as np
 
-        image = cv2.imread(str(entry.file), cv2.IMREAD_UNCHANGED)
+        where = f"{entry.file} (frames.jsonl line {entry.line})"
+        try:
+            data = read_limited(entry.file, MAX_FRAME_BYTES)
+        except FileRefused as exc:
+            raise DeviceFault(self._name, "grab", None, f"{where} {exc}") from None
+        except FileNotFoundError:
+            raise DeviceFault(self._name, "grab", None, f"{where} is missing") from None
+        except OSError as exc:
+            raise DeviceFault(
+                self._name, "grab", None, f"{where} cannot be read: {exc.strerror or exc}"
+            ) from None
+        if data[:8] == _PNG and len(data) >= 24:
+            width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+            if width * height > MAX_FRAME_PIXELS:
+                raise DeviceFault(
+                    self._name,
+                    "grab",
+                    None,
+                    f"{where} is a PNG of {width} x {height} pixels, over the {MAX_FRAME_PIXELS:,} "
+                    "pixel limit (a decompression bomb?)",
+                )
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
         if image is None:
+            raise DeviceFault(self._name, "grab", None, f"{where} is not an image OpenCV can read")
+        if image.ndim == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        self._same_as_the_others(image, where)
+        return image
+
+    def _same_as_the_others(self, image: Any, where: str) -> None:
+        """A frame of another size or depth than the camera's first (or than ``size_px`` in
+        ``devices.json``) is refused: served silently, it moves a focus curve's peak."""
+        height, width = image.shape[:2]
+        kind = (int(width), int(height), str(image.dtype))
+        if self._kind is None:
+            described = self.set.described(self.camera, "size_px")
+            if isinstance(described, list) and len(described) == 2 and list(described) != [width, height]:
+                raise DeviceFault(
+                    self._name,
+                    "grab",
+                    None,
+                    f"{where} is {width} x {height} px, but devices.json gives camera {self.camera!r} "
+                    f"size_px {described}",
+                )
+            self._kind = kind
+            return
+        if kind != self._kind:
+            w0, h0, d0 = self._kind
             raise DeviceFault(
                 self._name,
                 "grab",
                 None,
-                f"{entry.file} (frames.jsonl line {entry.line}) is missing or not an image",
+                f"{where} is {width} x {height} px ({image.dtype}), but camera {self.camera!r}'s other "
+                f"frames are {w0} x {h0} px ({d0})",
             )
-        if image.ndim == 3:
-            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-        return image
 
 
 @device("files.focus_stage", params=_Member, simulated=True)

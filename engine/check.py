@@ -111,7 +111,8 @@ class _Checker:
             try:
                 t = expr.parse_template(value)
             except expr.ExprError as exc:
-                self.err(path, f"in {value!r}: {exc.message}", offset=exc.offset)
+                shown = value if len(value) <= 80 else f"{value[:60]}... ({len(value)} characters)"
+                self.err(path, f"in {shown!r}: {exc.message}", offset=exc.offset)
                 self.broken.add(path)
                 return value
             if t is None:
@@ -581,11 +582,17 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
     elif recipe.calibration is not None:
         try:
             calibration = (recipe_dir / recipe.calibration).resolve()
-            found = calibration.is_file()
+            found, special = calibration.is_file(), calibration.exists() and not calibration.is_file()
         except (OSError, ValueError) as exc:  # a NUL in the name, a name too long for the OS
             c.err(("calibration",), f"calibration file {recipe.calibration!r} cannot be looked for: {exc}")
-            calibration, found = None, True
-        if not found:
+            calibration, found, special = None, True, False
+        if special:
+            c.err(
+                ("calibration",),
+                f"calibration file {recipe.calibration!r} ({calibration}) is not a regular file "
+                "(a directory, a FIFO or a device)",
+            )
+        elif not found:
             c.err(
                 ("calibration",),
                 f"calibration file {recipe.calibration!r} not found (looked at {calibration})",

@@ -139,10 +139,31 @@ class Binary:
 Node = Const | Ref | Unary | Binary
 
 
+MAX_NESTING = 40
+"""Parentheses and unary operators nested deeper are refused (the parser and evaluator recurse)."""
+MAX_OPERATORS = 200
+"""An expression with more operators is refused: its tree is evaluated recursively."""
+MAX_MAGNITUDE = 1e300
+"""A number computed beyond this is refused (a float overflows at 1.8e308; an integer of 4300
+digits cannot even be printed)."""
+
+
 class _Parser:
     def __init__(self, src: str) -> None:
         self.toks = _tokenize(src)
         self.i = 0
+        self.depth = 0
+        self.operators = 0
+
+    def nest(self, offset: int) -> None:
+        self.depth += 1
+        if self.depth > MAX_NESTING:
+            raise ExprError(f"expression nested deeper than {MAX_NESTING} levels", offset)
+
+    def operator(self, offset: int) -> None:
+        self.operators += 1
+        if self.operators > MAX_OPERATORS:
+            raise ExprError(f"expression of more than {MAX_OPERATORS} operators; split it", offset)
 
     @property
     def tok(self) -> _Tok:
@@ -176,6 +197,7 @@ class _Parser:
         node = self.and_()
         while self.at("or"):
             t = self.take()
+            self.operator(t.offset)
             node = Binary("or", node, self.and_(), t.offset)
         return node
 
@@ -183,19 +205,24 @@ class _Parser:
         node = self.not_()
         while self.at("and"):
             t = self.take()
+            self.operator(t.offset)
             node = Binary("and", node, self.not_(), t.offset)
         return node
 
     def not_(self) -> Node:
         if self.at("not"):
             t = self.take()
-            return Unary("not", self.not_(), t.offset)
+            self.nest(t.offset)
+            node = Unary("not", self.not_(), t.offset)
+            self.depth -= 1
+            return node
         return self.cmp()
 
     def cmp(self) -> Node:
         node = self.sum()
         if self.at("==", "!=", "<", "<=", ">", ">="):
             t = self.take()
+            self.operator(t.offset)
             node = Binary(t.text, node, self.sum(), t.offset)
             if self.at("==", "!=", "<", "<=", ">", ">="):
                 raise ExprError("chained comparisons are not supported; use 'and'", self.tok.offset)
@@ -205,6 +232,7 @@ class _Parser:
         node = self.term()
         while self.at("+", "-"):
             t = self.take()
+            self.operator(t.offset)
             node = Binary(t.text, node, self.term(), t.offset)
         return node
 
@@ -212,13 +240,17 @@ class _Parser:
         node = self.unary()
         while self.at("*", "/", "%"):
             t = self.take()
+            self.operator(t.offset)
             node = Binary(t.text, node, self.unary(), t.offset)
         return node
 
     def unary(self) -> Node:
         if self.at("-", "+"):
             t = self.take()
-            return Unary(t.text, self.unary(), t.offset)
+            self.nest(t.offset)
+            node = Unary(t.text, self.unary(), t.offset)
+            self.depth -= 1
+            return node
         return self.atom()
 
     def atom(self) -> Node:
@@ -241,9 +273,10 @@ class _Parser:
                 raise ExprError(f"expected a value, found {t.text!r}", t.offset)
             return self.ref()
         if self.at("("):
-            self.take()
+            self.nest(self.take().offset)
             node = self.or_()
             self.expect(")")
+            self.depth -= 1
             return node
         found = t.text or "end of expression"
         raise ExprError(f"expected a value, found {found!r}", t.offset)
@@ -429,6 +462,18 @@ def evaluate(node: Node, lookup: Callable[[Ref], Any]) -> Any:
         raise ExprError(f"cannot compute {_kind(a)} {a!r} {op} {_kind(b)} {b!r}", node.offset)
     if op in ("/", "%") and b == 0:
         raise ExprError(f"division by zero ({a!r} {op} 0)", node.offset)
+    try:
+        if isinstance(a, int) and isinstance(b, int) and op == "*" and _too_big(abs(a) * 1.0 * abs(b)):
+            raise OverflowError("the product is too large")
+        value = _arithmetic(op, a, b)
+        if _too_big(value) or (isinstance(value, float) and math.isinf(value) and _finite(a) and _finite(b)):
+            raise OverflowError("the result is too large")
+    except (OverflowError, ValueError) as exc:
+        raise ExprError(f"cannot compute {_short(a)} {op} {_short(b)}: {exc}", node.offset) from None
+    return value
+
+
+def _arithmetic(op: str, a: Any, b: Any) -> Any:
     if op == "+":
         return a + b
     if op == "-":
@@ -438,6 +483,25 @@ def evaluate(node: Node, lookup: Callable[[Ref], Any]) -> Any:
     if op == "/":
         return a / b
     return math.fmod(a, b)
+
+
+def _too_big(value: Any) -> bool:
+    """Beyond :data:`MAX_MAGNITUDE` (NaN and infinities are values of their own, not overflows)."""
+    try:
+        return math.isfinite(value) and abs(value) > MAX_MAGNITUDE
+    except OverflowError:  # an integer too large for a float
+        return True
+
+
+def _finite(value: Any) -> bool:
+    return not isinstance(value, float) or math.isfinite(value)
+
+
+def _short(value: Any) -> str:
+    """A number as an error message can show it (a 900-digit integer is not spelled out)."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**30:
+        return f"an integer of {len(str(abs(value))) if abs(value) < 10**4000 else 'over 4000'} digits"
+    return repr(value)
 
 
 def infer(node: Node, ref_type: Callable[[Ref], Type]) -> Type:

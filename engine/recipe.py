@@ -100,7 +100,10 @@ class Step(_Strict):
     )
     when: Condition = Field(None, description="Run the step only when this ${...} condition is true.")
     timeout_s: float | None = Field(
-        None, gt=0, description="Fail the step if it runs longer than this (seconds)."
+        None,
+        gt=0,
+        le=604_800,
+        description="Fail the step if it runs longer than this (seconds, at most a week).",
     )
     description: str = Field("", description="What the step is for, shown in the run's log.")
     retry: Retry | None = Field(None, description="Run the step again when it fails with these errors.")

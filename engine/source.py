@@ -9,14 +9,19 @@ check can point at the key or value at fault. It is stricter than ``yaml.safe_lo
 - no tags beyond the core ones (``!!str``, ``!!int``, ``!!float``, ``!!bool``, ``!!null``,
   ``!!seq``, ``!!map``): nothing can build an object;
 - duplicate keys, non-string keys and merge keys (``<<``) are errors, not silent overrides;
-- files over :data:`MAX_BYTES`, nesting deeper than :data:`MAX_DEPTH`, recursive aliases and
-  alias expansion beyond :data:`MAX_NODES` nodes (the "billion laughs") are refused.
+- files over :data:`MAX_BYTES` or not regular (a FIFO, a device: read only up to the cap plus
+  one byte, never waited on), nesting deeper than :data:`MAX_DEPTH`, recursive aliases and alias
+  expansion beyond :data:`MAX_NODES` nodes or :data:`MAX_EXPANDED_BYTES` of text (the "billion
+  laughs") are refused.
 """
 
 from __future__ import annotations
 
+import errno
 import math
+import os
 import re
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,11 +32,25 @@ from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from microalign.engine.diagnostics import Diagnostics, Problem, RecipeError
 
-__all__ = ["MAX_BYTES", "MAX_DEPTH", "MAX_NODES", "Located", "Span", "load_file", "load_text"]
+__all__ = [
+    "MAX_BYTES",
+    "MAX_DEPTH",
+    "MAX_EXPANDED_BYTES",
+    "MAX_NODES",
+    "FileRefused",
+    "Located",
+    "Span",
+    "load_file",
+    "load_text",
+    "read_limited",
+]
 
 MAX_BYTES = 1 << 20
 MAX_DEPTH = 64
 MAX_NODES = 100_000
+MAX_EXPANDED_BYTES = 8 * MAX_BYTES
+"""The scalars' text, aliases expanded, at most: one long string aliased a thousand times asks
+for gigabytes in few nodes."""
 
 Path_ = tuple[str | int, ...]
 
@@ -159,6 +178,7 @@ class _Builder:
         self.out = Located(None, file)
         self.diag = Diagnostics()
         self.count = 0
+        self.bytes = 0  # text of the scalars built, aliases expanded
         self.seen: set[int] = set()
         self.aliases = 0
 
@@ -193,6 +213,14 @@ class _Builder:
             self.out.invalid.add(path)
             return None
         if isinstance(node, ScalarNode):
+            self.bytes += len(node.value)
+            if self.bytes > MAX_EXPANDED_BYTES:
+                top = self.out.where(path[:1], key=True)
+                raise _Refused(
+                    top,
+                    f"the file expands to more than {MAX_EXPANDED_BYTES >> 20} MiB of text through aliases "
+                    "(alias bomb)",
+                )
             value = self.scalar(node)
             if value is _BAD:
                 self.out.invalid.add(path)
@@ -365,19 +393,56 @@ def load_text(text: str, file: str = "<string>", *, lenient: bool = False) -> Lo
     return builder.out
 
 
+class FileRefused(ValueError):
+    """A file :func:`read_limited` will not read: not a regular file, or over its size limit."""
+
+
+_KINDS = {
+    stat.S_IFIFO: "a FIFO (named pipe)",
+    stat.S_IFCHR: "a character device",
+    stat.S_IFBLK: "a block device",
+    stat.S_IFSOCK: "a socket",
+}
+
+
+def read_limited(path: str | Path, limit: int) -> bytes:
+    """The bytes of the regular file ``path``, at most ``limit`` of them.
+
+    Opened without blocking and checked before it is read: a FIFO, a device or a socket is
+    :class:`FileRefused` (reading ``/dev/zero`` never ends, a FIFO waits for a writer), and so is
+    a file with more than ``limit`` bytes (read up to ``limit + 1``, whatever its size says: a
+    file in ``/proc`` says 0). OSError for a file that cannot be opened."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        st = os.fstat(fd)
+        mode = st.st_mode
+        if stat.S_ISDIR(mode):
+            raise IsADirectoryError(errno.EISDIR, "is a directory", str(path))
+        if not stat.S_ISREG(mode):
+            raise FileRefused(f"is {_KINDS.get(stat.S_IFMT(mode), 'a special file')}, not a regular file")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(limit + 1)
+    finally:
+        os.close(fd)
+    if len(data) > limit:
+        size = max(st.st_size, len(data))
+        raise FileRefused(
+            f"file is {size}{'' if st.st_size >= len(data) else '+'} bytes, over the {limit} byte limit"
+        )
+    return data
+
+
 def load_file(path: str | Path, *, lenient: bool = False) -> Located:
-    """Read and parse a YAML file; unreadable, oversized or non-UTF-8 files are located errors."""
-    p = Path(path)
+    """Read and parse a YAML file; unreadable, oversized, special or non-UTF-8 files are located errors."""
     name = str(path)
     try:
-        size = p.stat().st_size
-        if size > MAX_BYTES:
-            raise RecipeError(name, 1, 1, f"file is {size} bytes, over the {MAX_BYTES} byte limit")
-        raw = p.read_bytes()
+        raw = read_limited(path, MAX_BYTES)
     except FileNotFoundError:
         raise RecipeError(name, 1, 1, "no such file") from None
     except IsADirectoryError:
         raise RecipeError(name, 1, 1, "is a directory, not a file") from None
+    except FileRefused as exc:
+        raise RecipeError(name, 1, 1, str(exc)) from None
     except OSError as exc:
         raise RecipeError(name, 1, 1, f"cannot read: {exc.strerror}") from None
     except ValueError as exc:  # a NUL in the path

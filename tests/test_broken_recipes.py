@@ -11,6 +11,7 @@ the registered step types, device types and the corpus folder, which change as p
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +19,7 @@ from pathlib import Path
 import pytest
 from support import ROOT, Cli, run_cli
 
-from microalign.engine.source import MAX_BYTES
+from microalign.engine.source import MAX_BYTES, MAX_EXPANDED_BYTES
 
 BROKEN = ROOT / "tests" / "fixtures" / "broken"
 FILES = sorted(BROKEN.glob("*.yaml"))
@@ -52,6 +53,14 @@ GENERATED: dict[str, tuple[bytes, list[str]]] = {
     "empty-file": (b"", [_EMPTY]),
     "blank-lines": (b"\n   \n\n", [_EMPTY]),
     "oversized": (_BIG, [f"1:1: file is {len(_BIG)} bytes, over the {MAX_BYTES} byte limit"]),
+    # one 100 kB string aliased 100 times: few nodes, 10 MB of text (a MemoryError at 900 kB x 9000)
+    "string-alias-bomb": (
+        b"name: bomb\nvars:\n  s: &s " + b"x" * 100_000 + b"\n  many: [" + b", ".join([b"*s"] * 100) + b"]\n"
+        b"steps: [{id: a, use: message, with: {text: hi}}]\n",
+        [
+            f"2:1: the file expands to more than {MAX_EXPANDED_BYTES >> 20} MiB of text through aliases (alias bomb)"
+        ],
+    ),
 }
 
 # Where the tool is wrong today: the expectation in the file says what it SHOULD report.
@@ -188,6 +197,19 @@ def test_all_files_at_once(batch: Batch):
     assert silent == [], "files with no problem reported"
     wrong = [c.name for c in CASES if not c.xfail and batch.lines[c.name] != _expected(c, batch.fill)]
     assert wrong == []
+
+
+@pytest.mark.parametrize("special", ["/dev/zero", "/dev/urandom", "fifo", "/dev/null"])
+def test_a_special_file_is_refused_not_read(tmp_path, special: str) -> None:
+    """``/dev/zero`` never ends, ``/dev/urandom`` is endless noise and a FIFO waits for a writer:
+    each is refused at once (a MemoryError, and hangs, before)."""
+    path = tmp_path / "recipe.yaml" if special == "fifo" else Path(special)
+    kind = "a FIFO (named pipe)" if special == "fifo" else "a character device"
+    if special == "fifo":
+        os.mkfifo(path)
+    result = run_cli("validate", str(path), timeout=60)
+    assert (result.returncode, result.stdout) == (2, "")
+    assert result.stderr == f"{path}:1:1: is {kind}, not a regular file\n"
 
 
 def test_valid_example_validates(tmp_path):

@@ -278,7 +278,7 @@ def test_a_missing_image_and_a_missing_set_are_named(tmp_path: Path) -> None:
     out = run_cli("run", str(tmp_path / "focus.yaml"), "--logs", str(tmp_path / "logs"), "--json")
     assert out.returncode == 1
     message = out.json()["error"]["message"]
-    assert "f001.png (frames.jsonl line 2) is missing or not an image" in message
+    assert "f001.png (frames.jsonl line 2) is missing" in message
     shutil.rmtree(tmp_path / "captured")
     out = run_cli("run", str(tmp_path / "focus.yaml"), "--logs", str(tmp_path / "logs"), "--json")
     assert out.returncode == 1

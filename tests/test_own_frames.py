@@ -232,7 +232,7 @@ def test_a_stack_every_two_um_is_too_coarse_for_the_focus_search(
     assert out.returncode == 1
     assert (
         "error: step 'equator_L' (focus): focus on 'cam_L' over -30.0..30.0 um did not converge: "
-        "the peak is uncertain to 0.39 um (1 sigma), more than the tolerance 0.35 um"
+        "the peak is uncertain to 0.44 um (1 sigma), more than the tolerance 0.35 um"
     ) in out.stdout
     # the frames were up to 1 um from where asked: more than a quarter of the depth of field
     warned = re.search(
@@ -386,7 +386,7 @@ def test_what_a_folder_lacks_is_said(own: tuple[Path, dict[str, Any]], tmp_path:
         "the cameras cam_L (its frames' `camera`) and focus_L (the devices in its frames' `state`); "
         "a device a step names must be one of them"
     )
-    (named,) = documented(".../recipes/measure_hole.yaml:74:20:")
+    (named,) = documented(".../recipes/measure_hole.yaml:76:20:")
     assert named.removeprefix("...") in out.stderr
     assert named.endswith("step 'equator_R': no device named 'cam_R' (did you mean 'cam_L'?)")
 

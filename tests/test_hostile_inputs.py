@@ -1,0 +1,151 @@
+"""Hostile inputs, second round: numbers that overflow at run time, and frame sets whose files
+are special, huge or of another size than their neighbours. Each gave an internal error, a hang
+or a silently wrong result before; each is now an error that names the file (and line) at fault.
+The recipe-file cases (alias bombs of long strings, deep expressions, huge timeouts, special
+files as recipes) are in the broken-recipe corpus (tests/test_broken_recipes.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import textwrap
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from support import run_cli
+from test_frames_replay import FOCUS_ON_SET, make_set
+
+from microalign.devices.files import MAX_FRAME_PIXELS, FrameSetError, read_frame_set
+from microalign.engine import expr
+
+BIG = "1" + "0" * 200  # 201 digits: a number the recipe loader accepts
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("${vars.i % 2}", "cannot compute inf % 2: math domain error"),
+        ("${vars.big * vars.big}", "cannot compute an integer of 201 digits * an integer of 201 digits"),
+        (
+            "${vars.big * vars.big * 7 / 7}",
+            "cannot compute an integer of 201 digits * an integer of 201 digits",
+        ),
+        ("${vars.big * 1.0e200}", "the result is too large"),
+    ],
+)
+def test_a_number_that_overflows_at_run_time_is_a_located_failure(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    recipe = tmp_path / "numbers.yaml"
+    recipe.write_text(
+        textwrap.dedent(
+            f"""\
+            name: numbers
+            vars: {{i: .inf, big: {BIG}}}
+            steps:
+              - {{id: first, use: message, with: {{text: start}}}}
+              - id: computed
+                use: message
+                with: {{text: "value {text}"}}
+            """
+        )
+    )
+    out = run_cli("run", str(recipe), "--dry-run", "--logs", str(tmp_path / "logs"), "--json")
+    assert out.returncode == 1 and "Traceback" not in out.stderr and "internal error" not in out.stderr
+    error = json.loads(out.stdout)["error"]["message"]
+    assert error.startswith(f"{recipe}:7:19: cannot compute ") and message in error, error
+    run_dir = Path(json.loads(out.stdout)["run_dir"])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["error"]["message"] == error and summary["steps"] == {"first": {"text": "start"}}
+
+
+def test_an_expression_that_could_overflow_the_stack_is_refused_with_its_offset() -> None:
+    for src, message in [
+        ("(" * 41 + "1" + ")" * 41, "expression nested deeper than 40 levels"),
+        ("-" * 41 + "1", "expression nested deeper than 40 levels"),
+        ("not " * 41 + "true", "expression nested deeper than 40 levels"),
+        (" + ".join(["1"] * 202), "expression of more than 200 operators; split it"),
+    ]:
+        with pytest.raises(expr.ExprError, match=message):
+            expr.parse(src)
+    # at the bounds, fine
+    assert expr.evaluate(expr.parse("(" * 40 + "1" + ")" * 40), lambda r: None) == 1
+    assert expr.evaluate(expr.parse(" + ".join(["1"] * 201)), lambda r: None) == 201
+
+
+def _run_on_set(tmp_path: Path):  # type: ignore[no-untyped-def]
+    (tmp_path / "focus.yaml").write_text(FOCUS_ON_SET)
+    out = run_cli("run", str(tmp_path / "focus.yaml"), "--logs", str(tmp_path / "logs"), "--json", timeout=60)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    return json.loads(out.stdout)["error"]["message"]
+
+
+def test_a_frame_of_another_size_among_the_sets_is_refused(tmp_path: Path) -> None:
+    """One 160 x 120 frame among 320 x 240 ones moved the focus peak; now it names its file."""
+    make_set(tmp_path / "captured", [float(z) for z in range(-40, 41, 4)], focus_um=6.0)
+    small = np.full((120, 160), 200, np.uint8)
+    cv2.imwrite(str(tmp_path / "captured" / "f011.png"), small)  # the frame at 4 um
+    message = _run_on_set(tmp_path)
+    assert (
+        "f011.png (frames.jsonl line 12) is 160 x 120 px (uint8), but camera 'microscope''s other frames "
+        "are 320 x 240 px (uint8)" in message
+    )
+
+
+def test_a_size_in_devices_json_that_no_frame_has_is_refused(tmp_path: Path) -> None:
+    make_set(tmp_path / "captured", [float(z) for z in range(-40, 41, 4)], focus_um=6.0)
+    header = {
+        "format": "microalign.frames/1",
+        "devices": {"microscope": {"kind": "camera", "size_px": [640, 480]}},
+    }
+    (tmp_path / "captured" / "devices.json").write_text(json.dumps(header))
+    message = _run_on_set(tmp_path)
+    assert "is 320 x 240 px, but devices.json gives camera 'microscope' size_px [640, 480]" in message
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG that claims ``width x height`` 8-bit grey pixels (its data: one compressed row)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return len(data).to_bytes(4, "big") + kind + data + zlib.crc32(kind + data).to_bytes(4, "big")
+
+    ihdr = width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([8, 0, 0, 0, 0])
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+        + chunk(b"IEND", b"")
+    )
+
+
+def test_a_decompression_bomb_is_refused_before_it_is_decoded(tmp_path: Path) -> None:
+    make_set(tmp_path / "captured", [float(z) for z in range(-40, 41, 4)], focus_um=6.0)
+    (tmp_path / "captured" / "f000.png").write_bytes(_png_header(20000, 20000))
+    message = _run_on_set(tmp_path)
+    assert (
+        f"f000.png (frames.jsonl line 1) is a PNG of 20000 x 20000 pixels, over the {MAX_FRAME_PIXELS:,} pixel "
+        "limit (a decompression bomb?)"
+    ) in message
+
+
+def test_a_fifo_for_a_frame_is_refused_not_waited_on(tmp_path: Path) -> None:
+    """A FIFO in place of a PNG hung the run for ever."""
+    make_set(tmp_path / "captured", [float(z) for z in range(-40, 41, 4)], focus_um=6.0)
+    (tmp_path / "captured" / "f000.png").unlink()
+    os.mkfifo(tmp_path / "captured" / "f000.png")
+    message = _run_on_set(tmp_path)
+    assert "f000.png (frames.jsonl line 1) is a FIFO (named pipe), not a regular file" in message
+
+
+@pytest.mark.parametrize("name", ["frames.jsonl", "devices.json"])
+def test_a_special_file_as_the_sets_index_is_refused(tmp_path: Path, name: str) -> None:
+    make_set(tmp_path, [0.0, 1.0], focus_um=0.0)
+    (tmp_path / name).unlink(missing_ok=True)
+    os.mkfifo(tmp_path / name)
+    with pytest.raises(
+        FrameSetError, match=rf"{tmp_path / name}: is a FIFO \(named pipe\), not a regular file"
+    ):
+        read_frame_set(tmp_path)
