@@ -18,15 +18,16 @@ off the equator, frames taken and error in depths of field, on the bench's L cam
 from __future__ import annotations
 
 import math
+import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_scratch import scratch
 
 ROOT = Path(__file__).resolve().parent.parent
 RECIPE = ROOT / "recipes" / "align_tube_to_hole.yaml"
@@ -128,6 +129,7 @@ def run_scene(
         result = _run(RECIPE, [*scene.sets(), *extra_sets], logs, plugins or load_plugins())
         elapsed = time.perf_counter() - t0
     summary = result.summary
+    shutil.rmtree(result.run_dir, ignore_errors=True)  # its frames: 55 MB a scene, and the summary is here
     out: dict[str, Any] = {
         "scene": scene,
         "status": result.status,
@@ -151,7 +153,7 @@ def bench_pipeline(n: int = 20) -> dict[str, Any]:
     from microalign.engine.plugins import load_plugins
 
     plugins = load_plugins()
-    logs = Path(tempfile.mkdtemp(prefix="microalign-bench-pipeline-"))
+    logs = scratch("microalign-bench-pipeline-")
     results = []
     for k, scene in enumerate(scenes(n)):
         r = run_scene(scene, logs, plugins)
@@ -277,7 +279,7 @@ def bench_families(n: int = 20) -> dict[str, Any]:
     from microalign.engine.plugins import load_plugins
 
     plugins = load_plugins()
-    logs = Path(tempfile.mkdtemp(prefix="microalign-bench-families-"))
+    logs = scratch("microalign-bench-families-")
     figures: dict[str, Any] = {}
     for name in [*FAMILIES, RANDOM_MIX]:
         family_scenes = scenes(
@@ -325,7 +327,7 @@ def bench_families(n: int = 20) -> dict[str, Any]:
 def bench_dryrun(rounds: int = 3) -> dict[str, float]:
     """Median wall time of ``microalign run recipes/align_tube_to_hole.yaml --dry-run``."""
     exe = Path(sys.executable).parent / "microalign"
-    logs = Path(tempfile.mkdtemp(prefix="microalign-bench-dryrun-"))
+    logs = scratch("microalign-bench-dryrun-")
     times = []
     for _ in range(rounds):
         t0 = time.perf_counter()
@@ -458,7 +460,7 @@ def bench_selfcal(n: int = 20) -> dict[str, Any]:
     from microalign.engine.plugins import load_plugins
 
     plugins = load_plugins()
-    logs = Path(tempfile.mkdtemp(prefix="microalign-bench-selfcal-"))
+    logs = scratch("microalign-bench-selfcal-")
     results = []
     for k, cs in enumerate(cal_scenes(n)):
         r = run_selfcal(cs, logs, plugins)

@@ -14,9 +14,10 @@ import json
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+from bench_scratch import scratch
 
 ROOT = Path(__file__).resolve().parent.parent
 HARDWARE = ROOT / "recipes" / "align_tube_to_hole.hardware.yaml"
@@ -76,7 +77,7 @@ def bench_position_reads() -> dict[str, float]:
 
 def bench_emulated_run(rounds: int = 3) -> dict[str, float]:
     exe = Path(sys.executable).parent / "microalign"
-    logs = Path(tempfile.mkdtemp(prefix="microalign-bench-emulate-"))
+    logs = scratch("microalign-bench-emulate-")
     times: dict[str, list[float]] = {"--emulate": [], "--dry-run": []}
     truth = 0.0
     for _ in range(rounds):

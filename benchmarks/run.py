@@ -12,10 +12,11 @@ import platform
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
+
+from bench_scratch import scratch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -41,7 +42,7 @@ def engine_overhead() -> dict[str, float]:
     from microalign.engine.runner import Runner
 
     plugins = load_plugins(["bench_plugin"])
-    tmp = Path(tempfile.mkdtemp(prefix="microalign-bench-"))
+    tmp = scratch("microalign-bench-")
 
     def engine(use: str, n: int) -> float:
         compiled = load_recipe(_recipe(tmp / f"{use}.yaml", use, n), plugins.registry)

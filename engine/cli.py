@@ -118,6 +118,11 @@ def _parser() -> argparse.ArgumentParser:
         "--no-frames", action="store_true", help="do not keep the grabbed frames in frames/ (PNG, lossless)"
     )
     r.add_argument(
+        "--share",
+        action="store_true",
+        help="let other users read the run's record (its folder 0755; by default 0700, the owner's only)",
+    )
+    r.add_argument(
         "-y",
         "--yes",
         action="store_true",

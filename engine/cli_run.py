@@ -101,7 +101,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         console = Console()
         plugins.pm.register(console, name="microalign.console")
     recording = RecordingOptions(
-        not args.no_rrd, args.viewer, args.connect, args.image_codec, not args.no_frames
+        not args.no_rrd, args.viewer, args.connect, args.image_codec, not args.no_frames, args.share
     )
     runner = Runner(
         compiled,

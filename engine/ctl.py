@@ -1,13 +1,14 @@
 """The control socket of a run, ``RUN_DIR/control.sock``: the transport of ``microalign ctl``.
 
 One exchange per connection: the client sends one JSON object on one line (UTF-8, ``\\n``-ended),
-``{"command": "<name>", ...fields}``; the server calls ``handle(request)`` on its one thread (one
-request at a time), sends back what it returns as one JSON object on one line and closes. A
-request it cannot use (not UTF-8, not JSON, not an object, no string ``"command"``, a line over
+``{"command": "<name>", ...fields}``; the server reads each connection on a thread of its own (up
+to :data:`MAX_CLIENTS` at once, each with its own deadline: an idle client holds up no other),
+calls ``handle(request)`` for one request at a time, sends back what it returns as one JSON
+object on one line and closes. A request it cannot use (not UTF-8, not JSON, not an object, no string ``"command"``, a line over
 64 KiB, no newline before the client closes or within 2 s) and an exception raised by ``handle``
 are answered ``{"ok": false, "error": "<what went wrong>"}``; the server serves on. Only the
 run's owner may connect: the file is mode 0600 and the server refuses a peer whose uid
-(``SO_PEERCRED``) is not its own. A path too long for ``sockaddr_un`` is reached through
+(``SO_PEERCRED``) is not its own, and the client talks only to a server of its own uid. A path too long for ``sockaddr_un`` is reached through
 ``/proc/self/fd/<fd of the run dir>/control.sock``. Linux only.
 """
 
@@ -32,6 +33,7 @@ __all__ = ["MAX_LINE", "READ_DEADLINE_S", "SOCKET_NAME", "ControlServer", "reque
 
 SOCKET_NAME = "control.sock"
 MAX_LINE = 64 * 1024  # bytes in a request line, newline excluded
+MAX_CLIENTS = 64  # connections read at once; one more is answered "busy" at once
 READ_DEADLINE_S = 2.0  # a client has this long to send its line: a silent one cannot stall the run
 _KILLED = "(not started, or killed; `microalign repair` salvages a killed run)"
 _TICK_S = 0.2  # how often the server thread looks at its stop flag
@@ -92,6 +94,8 @@ class ControlServer:
         self._stop = threading.Event()
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
+        self._clients = threading.BoundedSemaphore(MAX_CLIENTS)
+        self._one_at_a_time = threading.Lock()  # handle() sees one request at a time
 
     @property
     def path(self) -> Path:
@@ -152,14 +156,29 @@ class ControlServer:
                 log.exception("control socket %s: accept failed", self.path)
                 time.sleep(_TICK_S)
                 continue
+            if self._stop.is_set():
+                conn.close()
+                break
+            if not self._clients.acquire(blocking=False):  # that many idle clients: say so, at once
+                with conn, contextlib.suppress(OSError):
+                    conn.settimeout(_TICK_S)
+                    conn.sendall(_encode({"ok": False, "error": "busy: too many clients connected"}))
+                continue
+            # each connection on its own thread, with its own deadline: an idle client cannot
+            # hold up the next one (commands still reach the run one at a time)
+            threading.Thread(
+                target=self._serve_conn, args=(conn,), name="microalign-ctl-conn", daemon=True
+            ).start()
+
+    def _serve_conn(self, conn: socket.socket) -> None:
+        try:
             with conn:
-                if self._stop.is_set():
-                    break
-                try:
-                    self._serve_one(conn)
-                except Exception as exc:  # never the server's end; an OSError: the client went away
-                    level = logging.DEBUG if isinstance(exc, OSError) else logging.ERROR
-                    log.log(level, "control socket %s: a connection failed", self.path, exc_info=True)
+                self._serve_one(conn)
+        except Exception as exc:  # never the server's end; an OSError: the client went away
+            level = logging.DEBUG if isinstance(exc, OSError) else logging.ERROR
+            log.log(level, "control socket %s: a connection failed", self.path, exc_info=True)
+        finally:
+            self._clients.release()
 
     def _serve_one(self, conn: socket.socket) -> None:
         creds = conn.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
@@ -169,7 +188,8 @@ class ControlServer:
                 raise _BadRequest(f"refused: uid {uid} is not the owner of this run (uid {os.geteuid()})")
             req = _parse(self._read_line(conn))
             try:
-                data = _encode(self._handle(req))
+                with self._one_at_a_time:
+                    data = _encode(self._handle(req))
             except Exception as exc:
                 log.exception("control command %r failed", req["command"])
                 data = _encode({"ok": False, "error": f"{type(exc).__name__}: {exc}"})
@@ -196,6 +216,18 @@ class ControlServer:
         return bytes(buf[:end])
 
 
+def _check_server(sock: socket.socket, run_dir: Path, path: Path) -> None:
+    """Talk only to a server of our own: another user's process that put a socket in the run's
+    folder (a folder others could write to) must not take, or answer, our commands."""
+    creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+    _pid, uid, _gid = struct.unpack("3i", creds)
+    if uid != os.geteuid():
+        raise MicroalignError(
+            f"{run_dir}: the control socket {path} is served by uid {uid}, not by you (uid {os.geteuid()}): "
+            "refusing to talk to it (another user's process?); nothing was sent"
+        )
+
+
 def _not_running(run_dir: Path) -> str:
     try:
         status = json.loads((run_dir / "summary.json").read_text(encoding="utf-8")).get("status")
@@ -219,6 +251,7 @@ def request(run_dir: Path, command: str, timeout_s: float = 5.0, **fields: Any) 
     try:
         with _unix_socket(timeout_s) as sock:
             _at(path, sock.connect)
+            _check_server(sock, run_dir, path)
             # a server that refuses us answers without reading: its reply is still there to read
             with contextlib.suppress(BrokenPipeError, ConnectionResetError):
                 sock.sendall(line, socket.MSG_NOSIGNAL)

@@ -18,6 +18,7 @@ written as soon as they can. A record that could not be written whole says so
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
@@ -30,9 +31,17 @@ from typing import IO, Any
 
 import yaml
 
-from microalign.engine.errors import RecordUnwritable, write_failure
+from microalign.engine.errors import MicroalignError, RecordUnwritable, write_failure
 
-__all__ = ["RESERVE_BYTES", "RESERVE_NAME", "RunRecord", "jsonable", "new_run_dir"]
+__all__ = [
+    "RESERVE_BYTES",
+    "RESERVE_NAME",
+    "RecordBusy",
+    "RunRecord",
+    "jsonable",
+    "new_run_dir",
+    "record_busy",
+]
 
 RESERVE_NAME = ".space-reserve"
 RESERVE_BYTES = 1 << 20
@@ -42,17 +51,23 @@ PENDING_MAX_BYTES = 64 << 20
 """Events held in memory while the disk is full, at most (the rest are counted, not kept)."""
 
 
-def new_run_dir(logs: Path, recipe_name: str, wall: float | None = None) -> tuple[str, Path]:
-    """Create a fresh run folder; returns ``(run_id, path)``."""
+def new_run_dir(
+    logs: Path, recipe_name: str, wall: float | None = None, shared: bool = False
+) -> tuple[str, Path]:
+    """Create a fresh run folder, mode 0700 (0755 when ``shared``) whatever the umask; returns
+    ``(run_id, path)``. Owner-only, no other user can read the record or put a socket of their
+    own where ``microalign ctl`` looks for the run's."""
     stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(wall if wall is not None else time.time()))
     slug = re.sub(r"[^A-Za-z0-9_.-]+", "-", recipe_name).strip("-")[:40] or "recipe"
     for _ in range(100):
         run_id = secrets.token_hex(3)
         path = logs / f"{stamp}-{slug}-{run_id}"
+        logs.mkdir(parents=True, exist_ok=True)
         try:
-            path.mkdir(parents=True, exist_ok=False)
+            path.mkdir(mode=0o700, exist_ok=False)
         except FileExistsError:
             continue
+        os.chmod(path, 0o755 if shared else 0o700)
         return run_id, path
     raise OSError(f"cannot create a unique run folder under {logs}")
 
@@ -94,6 +109,24 @@ def _default(value: Any) -> Any:
 _ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_default)
 
 
+class RecordBusy(MicroalignError):
+    """Another process writes this run record: the run is live, or being resumed."""
+
+
+def record_busy(run_dir: Path) -> bool:
+    """Whether a live process holds the record of ``run_dir`` (its events file's lock)."""
+    try:
+        with open(run_dir / "events.jsonl", "rb") as f:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                return True
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+    except OSError:
+        return False
+    return False
+
+
 class RunRecord:
     """Writes a run's folder. Every method is safe to call after a failure, and none raises
     because the disk is full except :meth:`write_recipe` and :meth:`write_summary`
@@ -103,6 +136,15 @@ class RunRecord:
         self.dir = run_dir
         # unbuffered: each event is one write() to the OS, so a killed process loses nothing
         self._events: IO[bytes] | None = open(run_dir / "events.jsonl", "ab", buffering=0)  # noqa: SIM115
+        try:  # one writer at a time: the run, or one resume of it (the lock goes with the process)
+            fcntl.flock(self._events.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._events.close()
+            self._events = None
+            raise RecordBusy(
+                f"{run_dir}: the run record is in use by another process (the run itself, or a resume "
+                "of it, is still going: see `microalign ctl status`)"
+            ) from None
         self._t0 = time.perf_counter()
         self.unwritten: OSError | None = None  # the first write that failed
         self._pending: list[bytes] = []  # events not yet written, in order

@@ -28,7 +28,7 @@ from typing import Any
 
 from microalign.engine import expr
 from microalign.engine.errors import MicroalignError, write_failure
-from microalign.engine.record import RESERVE_NAME
+from microalign.engine.record import RESERVE_NAME, record_busy
 from microalign.engine.viewer import rerun_executable
 
 __all__ = ["Repair", "repair_run"]
@@ -164,6 +164,11 @@ def _repair(run_dir: Path, force: bool) -> Repair:
     events_path = run_dir / "events.jsonl"
     if not events_path.is_file():
         raise MicroalignError(f"{run_dir}: not a run folder (no events.jsonl)")
+    if record_busy(run_dir):
+        raise MicroalignError(
+            f"{run_dir}: the run is live (its process, or a resume of it, holds the record): repair is "
+            "for a run whose process is gone"
+        )
     summary_path = run_dir / "summary.json"
     if summary_path.is_file() and not force:
         try:

@@ -17,6 +17,7 @@ from typing import Any
 
 from microalign.engine.compiled import Compiled, CompiledRepeat, CompiledStep
 from microalign.engine.errors import MicroalignError
+from microalign.engine.record import record_busy
 
 __all__ = ["Resume", "plan_resume", "resumable"]
 
@@ -65,6 +66,11 @@ def _events(run_dir: Path) -> list[dict[str, Any]]:
 
 def resumable(run_dir: Path) -> dict[str, Any]:
     """The summary of a run that can be resumed; :class:`MicroalignError` says why not."""
+    if record_busy(run_dir):
+        raise MicroalignError(
+            f"{run_dir}: the run is live (its process, or another resume of it, holds the record): "
+            "it cannot be resumed while it runs"
+        )
     summary_path = run_dir / "summary.json"
     if not summary_path.is_file():
         if (run_dir / "events.jsonl").is_file():

@@ -27,6 +27,9 @@ class RecordingOptions:
     """Images lossless (default) or JPEG-compressed to save space."""
     frames: bool = True
     """Keep every grabbed frame, lossless, with the devices' state, in ``frames/``."""
+    shared: bool = False
+    """The run folder readable by other users (mode 0755); by default only its owner may read it,
+    or reach its control socket (0700)."""
 
 
 @dataclass(frozen=True)

@@ -120,7 +120,7 @@ class Runner(RunDevices, RunPolicy):
             run_id, run_dir = resume.run_id, resume.run_dir
         else:
             try:
-                run_id, run_dir = new_run_dir(self.logs_dir, name, self.clock.wall())
+                run_id, run_dir = new_run_dir(self.logs_dir, name, self.clock.wall(), self.recording.shared)
             except OSError as exc:
                 raise MicroalignError(
                     f"cannot create a run folder under {self.logs_dir}: {exc.strerror or exc}"

@@ -102,9 +102,10 @@ def failure(run_dir: Path, command: str = "status", **kwargs: Any) -> str:
     return str(info.value)
 
 
-def as_nobody(run_dir: Path) -> str:
+def as_nobody(run_dir: Path, raw: bool = False) -> str:
     """``request(".", "status")`` from a forked child running as uid 65534 in ``run_dir``: its
-    reply as JSON, or its error message."""
+    reply as JSON, or its error message. ``raw``: a bare socket exchange instead (a client that
+    does not check whom it talks to), its reply line as it came."""
     read_fd, write_fd = os.pipe()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # 3.12+: fork with threads running
@@ -116,10 +117,17 @@ def as_nobody(run_dir: Path) -> str:
             os.setgroups([])
             os.setgid(NOBODY)
             os.setuid(NOBODY)
-            try:
-                out = json.dumps(request(Path("."), "status", timeout_s=3.0))
-            except MicroalignError as exc:
-                out = str(exc)
+            if raw:
+                with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+                    sock.settimeout(3.0)
+                    sock.connect("control.sock")
+                    sock.sendall(b'{"command": "status"}\n')
+                    out = sock.makefile("rb").readline().decode().strip()
+            else:
+                try:
+                    out = json.dumps(request(Path("."), "status", timeout_s=3.0))
+                except MicroalignError as exc:
+                    out = str(exc)
             os.write(write_fd, out.encode())
             code = 0
         finally:
@@ -250,11 +258,27 @@ def test_other_uid_is_refused(serve: Callable[..., ControlServer], run_dir: Path
     server = serve()
     run_dir.chmod(0o711)
     server.path.chmod(0o666)  # let the other user connect: SO_PEERCRED must still stop it
-    assert json.loads(as_nobody(run_dir)) == {
+    assert json.loads(as_nobody(run_dir, raw=True)) == {
         "ok": False,
         "error": f"refused: uid {NOBODY} is not the owner of this run (uid 0)",
     }
     assert request(run_dir, "status")["ok"] is True
+
+
+def test_a_client_talks_only_to_a_server_of_its_own(
+    serve: Callable[..., ControlServer], run_dir: Path
+) -> None:
+    """Another user's socket in a run folder (one others could write to): ``ctl`` refuses to talk
+    to it, so a spoofed server can neither take a command nor fake an answer to it."""
+    seen: list[dict[str, object]] = []
+    server = serve(lambda req: seen.append(req) or {"ok": True})
+    run_dir.chmod(0o711)
+    server.path.chmod(0o666)
+    assert as_nobody(run_dir) == (
+        f".: the control socket control.sock is served by uid 0, not by you (uid {NOBODY}): refusing to "
+        "talk to it (another user's process?); nothing was sent"
+    )
+    assert seen == []
 
 
 @dataclass(frozen=True)
@@ -414,3 +438,19 @@ def test_close_from_the_handler(run_dir: Path) -> None:
         assert failure(run_dir).startswith(f"{run_dir}: no control socket")
     finally:
         server.close()
+
+
+def test_idle_clients_do_not_hold_up_a_command(serve: Callable[..., ControlServer], run_dir: Path) -> None:
+    """50 clients connected and silent (each may take 2 s to send its line): a command answers
+    at once, not after 50 x 2 s (``ctl abort`` reported "did not answer" for an abort it delivered)."""
+    serve()
+    idle = []
+    try:
+        for _ in range(50):
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            at(run_dir, sock.connect)
+            idle.append(sock)
+        assert request(run_dir, "status", timeout_s=1.5)["ok"] is True  # under one idle client's 2 s
+    finally:
+        for sock in idle:
+            sock.close()

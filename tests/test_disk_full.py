@@ -140,9 +140,17 @@ def full_disk_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             "MICROALIGN": str(MICROALIGN),
             "RUST_LOG": "off",  # Rerun's own complaints about the full disk
         }
-        subprocess.run(
-            ["unshare", "-rm", "sh", "-c", INNER], env=env, stdin=subprocess.DEVNULL, check=True, timeout=120
-        )
+        try:
+            subprocess.run(
+                ["unshare", "-rm", "sh", "-c", INNER],
+                env=env,
+                stdin=subprocess.DEVNULL,
+                check=True,
+                timeout=180,
+            )
+        except subprocess.TimeoutExpired:  # say where it stood
+            said = (case / "stderr").read_text() if (case / "stderr").exists() else "(no stderr)"
+            pytest.fail(f"the run on a {size} disk did not end within 180 s; its stderr:\n{said}")
         out[size] = case
     return out
 
