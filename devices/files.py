@@ -100,6 +100,45 @@ def _read_small(path: Path, limit: int) -> bytes:
         raise FrameSetError(f"{path}: cannot read: {exc.strerror or exc}") from None
 
 
+def _finite(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _range(v: Any) -> bool:
+    return isinstance(v, list) and len(v) == 2 and all(_finite(x) for x in v) and v[0] < v[1]
+
+
+def _check_description(header: Path, name: str, entry: Any) -> None:
+    """FrameSetError naming ``devices.json``, the device and the field, for a description the
+    files.* devices cannot use: ``limits`` a ``[low, high]`` pair (or one per axis), ``size_px``
+    two whole numbers of pixels, ``stacking`` a stacking order."""
+    where = f"{header}: device {name!r}"
+    if not isinstance(entry, dict):
+        raise FrameSetError(f"{where}: a device is described by an object, not {json.dumps(entry)[:60]}")
+    limits = entry.get("limits")
+    if limits is not None and not (
+        _range(limits) or (isinstance(limits, list) and limits and all(map(_range, limits)))
+    ):
+        raise FrameSetError(
+            f"{where}: 'limits' must be [low, high] with low < high (or one such pair per axis), "
+            f"not {json.dumps(limits)[:60]}"
+        )
+    size = entry.get("size_px")
+    if size is not None and not (
+        isinstance(size, list)
+        and len(size) == 2
+        and all(isinstance(x, int) and not isinstance(x, bool) and 0 < x <= 100_000 for x in size)
+    ):
+        raise FrameSetError(
+            f"{where}: 'size_px' must be [width, height] in whole pixels, not {json.dumps(size)[:60]}"
+        )
+    stacking = entry.get("stacking")
+    if stacking is not None and stacking not in ("Rx.Ry", "Ry.Rx"):
+        raise FrameSetError(
+            f'{where}: \'stacking\' must be "Rx.Ry" or "Ry.Rx", not {json.dumps(stacking)[:60]}'
+        )
+
+
 def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
     """The entries of ``folder/frames.jsonl`` and the ``devices`` of ``devices.json`` (empty if
     absent); :class:`FrameSetError` names the file, line and field of the first problem."""
@@ -152,6 +191,8 @@ def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
         found = loaded.get("devices", {}) if isinstance(loaded, dict) else None
         if not isinstance(found, dict):
             raise FrameSetError(f"{header}: 'devices' must be an object")
+        for name, entry in found.items():
+            _check_description(header, name, entry)
         devices = found
     return entries, devices
 

@@ -149,3 +149,28 @@ def test_a_special_file_as_the_sets_index_is_refused(tmp_path: Path, name: str) 
         FrameSetError, match=rf"{tmp_path / name}: is a FIFO \(named pipe\), not a regular file"
     ):
         read_frame_set(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("devices", "message"),
+    [
+        ({"stage": {"limits": "abc"}}, r"device 'stage': 'limits' must be \[low, high\] with low < high"),
+        ({"stage": {"limits": [[[1]]]}}, r"device 'stage': 'limits' must be \[low, high\]"),
+        ({"stage": {"limits": [10, -10]}}, r"device 'stage': 'limits' must be \[low, high\] with low < high"),
+        ({"cam": {"size_px": "big"}}, r"device 'cam': 'size_px' must be \[width, height\] in whole pixels"),
+        (
+            {"cam": {"size_px": [-5, 3.5]}},
+            r"device 'cam': 'size_px' must be \[width, height\] in whole pixels",
+        ),
+        ({"platform": {"stacking": "Rz"}}, r"device 'platform': 'stacking' must be \"Rx.Ry\" or \"Ry.Rx\""),
+        ({"stage": 5}, r"device 'stage': a device is described by an object, not 5"),
+    ],
+)
+def test_a_device_description_the_set_cannot_use_is_named(
+    tmp_path: Path, devices: object, message: str
+) -> None:
+    """Bad limits and sizes gave internal errors (nothing on stdout under --json), or were used."""
+    make_set(tmp_path, [0.0, 1.0], focus_um=0.0)
+    (tmp_path / "devices.json").write_text(json.dumps({"format": "microalign.frames/1", "devices": devices}))
+    with pytest.raises(FrameSetError, match=rf"^{tmp_path / 'devices.json'}: {message}"):
+        read_frame_set(tmp_path)
