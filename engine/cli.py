@@ -368,17 +368,18 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_OK
     except Exception as exc:
+        from microalign.engine.console import printable
         from microalign.engine.diagnostics import RecipeError
         from microalign.engine.errors import MicroalignError
 
         if isinstance(exc, RecipeError):
-            print(exc, file=sys.stderr)
+            print(printable(str(exc)), file=sys.stderr)
             return EXIT_USAGE
         if isinstance(exc, UsageError):
-            print(f"error: {exc}", file=sys.stderr)
+            print(printable(f"error: {exc}"), file=sys.stderr)
             return EXIT_USAGE
         if isinstance(exc, MicroalignError):
-            print(f"error: {exc}", file=sys.stderr)
+            print(printable(f"error: {exc}"), file=sys.stderr)
             return EXIT_FAILED
         if os.environ.get("MICROALIGN_DEBUG"):
             raise

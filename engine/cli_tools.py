@@ -109,11 +109,12 @@ def _hung_up(served: Any) -> bool:
 def cmd_new(args: argparse.Namespace) -> int:
     import re
 
+    from microalign.engine.cli_common import UsageError
     from microalign.engine.errors import MicroalignError
     from microalign.engine.templates import recipe_template
 
     if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_.-]*", args.name):
-        raise MicroalignError(
+        raise UsageError(
             f"{args.name!r} is not a usable recipe name: start with a letter; letters, digits, _ . - only"
         )
     path = args.dir / f"{args.name}.yaml"

@@ -9,7 +9,29 @@ from typing import IO, Any
 from microalign.engine.hookspecs import hookimpl
 from microalign.engine.run import ControlEvent, RunInfo, StepInfo, StepResult
 
-__all__ = ["Console", "format_value", "print_result"]
+__all__ = ["Console", "format_value", "print_result", "printable"]
+
+# C0 and C1 controls but newline and tab, and the bidirectional overrides and isolates: a recipe's
+# name or a message holding them could rewrite the terminal (ANSI escapes) or make text read in
+# another order than it is (a "Trojan source" recipe)
+_UNSAFE = dict.fromkeys(
+    [
+        *range(0x00, 0x09),
+        *range(0x0B, 0x20),
+        *range(0x7F, 0xA0),
+        *range(0x202A, 0x202F),
+        *range(0x2066, 0x206A),
+    ]
+)
+
+
+def printable(text: str) -> str:
+    """``text`` with the characters that would act on a terminal spelled as escapes (``\\x1b``,
+    ``\\u202e``): what a recipe or a device says reaches the terminal as text, never as codes."""
+    if not any(ord(c) in _UNSAFE for c in text):
+        return text
+    return "".join(c.encode("unicode_escape").decode("ascii") if ord(c) in _UNSAFE else c for c in text)
+
 
 _MARK = {"ok": "ok", "skipped": "skip", "failed": "FAILED", "aborted": "ABORTED", "timeout": "TIMEOUT"}
 
@@ -18,11 +40,13 @@ def format_value(value: Any) -> str:
     """A short human form of an output: floats to 4 significant digits, lists in brackets."""
     if isinstance(value, float):
         return f"{value:.4g}"
+    if isinstance(value, str):
+        return printable(value)
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(format_value(v) for v in value) + "]"
     if isinstance(value, Mapping):
         return "{" + ", ".join(f"{k}: {format_value(v)}" for k, v in value.items()) + "}"
-    return str(value)
+    return printable(str(value))
 
 
 class Console:
@@ -39,7 +63,7 @@ class Console:
     @hookimpl
     def microalign_run_started(self, run: RunInfo) -> None:
         mode = " (dry run, serial devices emulated)" if run.emulated else " (dry run)" if run.dry_run else ""
-        print(f"running {run.recipe_name}{mode}: {run.run_dir}", file=self.out, flush=True)
+        print(printable(f"running {run.recipe_name}{mode}: {run.run_dir}"), file=self.out, flush=True)
 
     @hookimpl
     def microalign_step_started(self, step: StepInfo) -> None:
@@ -65,7 +89,7 @@ class Console:
             "declined": "NO",
         }.get(event.event, "note")
         clear = "\x1b[2K" if self.tty else ""
-        print(f"{clear}  {mark:<7} {event.message}", file=self.out, flush=True)
+        print(f"{clear}  {mark:<7} {printable(event.message)}", file=self.out, flush=True)
 
 
 def print_result(summary: Mapping[str, Any], out: IO[str]) -> None:
@@ -90,5 +114,5 @@ def print_result(summary: Mapping[str, Any], out: IO[str]) -> None:
     if held:
         print("\ncontrol: " + "; ".join(held), file=out)
     error = summary.get("error")
-    print(f"\n{summary['status']}" + (f": {error['message']}" if error else ""), file=out)
-    print(f"record: {summary['run_dir']}", file=out, flush=True)
+    print(printable(f"\n{summary['status']}" + (f": {error['message']}" if error else "")), file=out)
+    print(printable(f"record: {summary['run_dir']}"), file=out, flush=True)

@@ -63,7 +63,7 @@ _TOKEN = re.compile(
       | (?P<name>[A-Za-z_][A-Za-z0-9_]*)
       | (?P<op>==|!=|<=|>=|[-+*/%<>().\[\]])
     """,
-    re.VERBOSE,
+    re.VERBOSE | re.ASCII,  # digits and spaces are ASCII ones: int("١٢") would take Arabic-Indic digits
 )
 _KEYWORDS = {"and", "or", "not", "true", "false", "null"}
 

@@ -140,13 +140,21 @@ def _free_port() -> int:
 
 
 class _OneFileHandler(http.server.BaseHTTPRequestHandler):
-    """Serves exactly one file at ``/<name>``, readable from any origin (the viewer's page)."""
+    """Serves exactly one file at ``/<name>``, to the viewer's page: a browser is told it may read
+    it only from the viewer's own origin (``Access-Control-Allow-Origin`` is that origin, never
+    ``*``, so another web page the user has open cannot fetch the recording from localhost)."""
 
     server: _OneFileServer
 
+    def _allow_origin(self) -> None:
+        origin = self.headers.get("Origin")
+        if origin is not None and origin in self.server.origins:
+            self.send_header("Access-Control-Allow-Origin", origin)
+            self.send_header("Vary", "Origin")
+
     def _headers(self, code: int, length: int, ctype: str) -> None:
         self.send_response(code)
-        self.send_header("Access-Control-Allow-Origin", "*")
+        self._allow_origin()
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(length))
         self.send_header("Cache-Control", "no-store")
@@ -176,7 +184,7 @@ class _OneFileHandler(http.server.BaseHTTPRequestHandler):
 
     def do_OPTIONS(self) -> None:
         self.send_response(204)
-        self.send_header("Access-Control-Allow-Origin", "*")
+        self._allow_origin()
         self.send_header("Access-Control-Allow-Methods", "GET, HEAD, OPTIONS")
         self.send_header("Access-Control-Allow-Headers", "*")
         self.end_headers()
@@ -191,6 +199,7 @@ class _OneFileServer(http.server.ThreadingHTTPServer):
     def __init__(self, port: int, file: Path) -> None:
         self.file = file
         self.url_path = "/" + urllib.parse.quote(file.name)
+        self.origins: frozenset[str] = frozenset()  # the web viewer's, once its port is known
         super().__init__((_HOST, port), _OneFileHandler)
 
 
@@ -304,6 +313,7 @@ def serve_web(rrd: Path, web_port: int | None = None, data_port: int | None = No
     except OSError as exc:
         raise MicroalignError(f"cannot serve {rrd} on {_HOST}:{data_port}: {exc}") from exc
     port = web_port or _free_port()
+    files.origins = frozenset({f"http://{_HOST}:{port}", f"http://localhost:{port}"})
     # The viewer also hosts a gRPC proxy, by default on 9876: a second replay, or a live
     # viewer, would make it exit with "address in use", so it gets a free port of its own.
     # --serve-web, not --web-viewer: the latter also opens the system's browser on the proxy.

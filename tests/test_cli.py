@@ -183,7 +183,7 @@ def test_new_recipe_refuses_to_overwrite_or_a_bad_name(tmp_path) -> None:
     assert res.returncode == 1 and "exists already; not overwritten" in res.stderr
     assert (tmp_path / "taken.yaml").read_text() == "keep me"
     res = run_cli("new", "recipe", "../escape", "--dir", str(tmp_path))
-    assert res.returncode == 1 and "'../escape' is not a usable recipe name" in res.stderr
+    assert res.returncode == 2 and "'../escape' is not a usable recipe name" in res.stderr  # a usage error
 
 
 def test_a_literal_dollar_brace_in_a_step_without_references(tmp_path) -> None:

@@ -174,3 +174,40 @@ def test_a_device_description_the_set_cannot_use_is_named(
     (tmp_path / "devices.json").write_text(json.dumps({"format": "microalign.frames/1", "devices": devices}))
     with pytest.raises(FrameSetError, match=rf"^{tmp_path / 'devices.json'}: {message}"):
         read_frame_set(tmp_path)
+
+
+def test_terminal_codes_in_a_recipe_reach_the_terminal_as_text(tmp_path: Path) -> None:
+    """ANSI escapes (clear the screen, colour) and a right-to-left override in a recipe's name, a
+    message and an output were printed raw: a recipe could rewrite what the operator sees."""
+    recipe = tmp_path / "codes.yaml"
+    recipe.write_text(
+        'name: "demo\\e[31mred\\u202etxt"\n'
+        "steps:\n"
+        '  - {id: hi, use: message, with: {text: "say \\e[2J\\u202ehi"}}\n'
+        '  - {id: bad, use: wait, with: {duration_s: "${vars.nope}"}, description: "\\e[5m"}\n'
+    )
+    out = run_cli("run", str(recipe), "--dry-run", "--logs", str(tmp_path / "logs"))
+    shown = out.stdout + out.stderr
+    assert "\x1b" not in shown and "\u202e" not in shown, shown
+    assert "no variable 'nope' in vars" in shown  # the error itself, as text
+    recipe.write_text(
+        'name: "demo\\e[31mred\\u202etxt"\n'
+        "steps:\n"
+        '  - {id: hi, use: message, with: {text: "say \\e[2J\\u202ehi"}}\n'
+        "outputs:\n"
+        '  said: "${hi.text}"\n'
+    )
+    out = run_cli("run", str(recipe), "--dry-run", "--logs", str(tmp_path / "logs"))
+    assert out.returncode == 0, out.stderr
+    shown = out.stdout + out.stderr
+    assert "\x1b" not in shown and "\u202e" not in shown, shown
+    assert "running demo\\x1b[31mred\\u202etxt (dry run)" in shown
+    assert "said  say \\x1b[2J\\u202ehi" in out.stdout
+
+
+def test_digits_in_an_expression_are_ascii_ones() -> None:
+    """``int()`` takes Arabic-Indic and other digits: ``${١٢ + 1}`` was 13."""
+    with pytest.raises(expr.ExprError, match="unexpected character '١'"):
+        expr.parse("١٢ + 1")
+    with pytest.raises(expr.ExprError, match="unexpected character"):
+        expr.parse("vars.x\u2003+ 1")  # an em space is not a space of the language

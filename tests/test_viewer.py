@@ -51,9 +51,10 @@ recorder.microalign_run_finished(run, {{"status": "succeeded"}})
     return run_dir / "run.rrd"
 
 
-def get(url: str) -> tuple[int, dict[str, str], bytes]:
+def get(url: str, origin: str | None = None) -> tuple[int, dict[str, str], bytes]:
     assert url.startswith("http://127.0.0.1:")
-    with urllib.request.urlopen(url, timeout=10) as resp:  # noqa: S310 (checked above)
+    request = urllib.request.Request(url, headers={"Origin": origin} if origin else {})  # noqa: S310
+    with urllib.request.urlopen(request, timeout=10) as resp:  # noqa: S310 (checked above)
         return resp.status, dict(resp.headers), resp.read()
 
 
@@ -86,10 +87,14 @@ def test_serves_the_viewer_and_the_recording_then_stops_everything(rrd: Path, qu
         assert query["url"] == [server.data_url]
         assert server.data_url == f"http://127.0.0.1:{server.data_port}/run.rrd"
         assert get(server.url)[0] == 200
-        status, headers, body = get(server.data_url)
+        viewer = f"http://127.0.0.1:{server.web_port}"
+        status, headers, body = get(server.data_url, origin=viewer)
         assert status == 200
-        assert headers["Access-Control-Allow-Origin"] == "*"
+        assert headers["Access-Control-Allow-Origin"] == viewer  # the viewer's page may read it
         assert body == rrd.read_bytes()
+        # another page the user has open may not: no header, and the browser keeps the data from it
+        _, headers, _ = get(server.data_url, origin="http://evil.example")
+        assert "Access-Control-Allow-Origin" not in headers
         with pytest.raises(urllib.error.HTTPError) as missing:
             get(f"http://127.0.0.1:{server.data_port}/../../etc/passwd")
         assert missing.value.code == 404
