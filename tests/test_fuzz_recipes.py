@@ -112,6 +112,9 @@ _ALIAS_BOMB = b"".join(
     b"b%d: &b%d [%s]\n" % (i, i, b", ".join([b"*b%d" % (i - 1)] * 9) if i else b"x") for i in range(9)
 )
 
+# one long string aliased many times: few nodes, megabytes of text
+_STRING_BOMB = b"s: &s " + b"x" * 200_000 + b"\nmany: [" + b", ".join([b"*s"] * 60) + b"]\n"
+
 TOKENS: list[bytes] = [
     # structure
     b":",
@@ -203,6 +206,15 @@ TOKENS: list[bytes] = [
     _deep(70, b"{a: ", b"}"),
     b"- " * 80 + b"x",
     _ALIAS_BOMB,
+    _STRING_BOMB,
+    # expressions the parser and the evaluator recurse on, and numbers that overflow in them
+    b'"${' + _deep(150, b"(", b")", b"vars.x") + b'}"',
+    b'"${' + b" + ".join([b"1"] * 1000) + b'}"',
+    b'"${' + b"not " * 300 + b'true}"',
+    b'"${' + b"- " * 300 + b'1}"',
+    b'"${1' + b"0" * 299 + b" * 1" + b"0" * 299 + b'}"',
+    b'"${1.0e300 * 1.0e300}"',
+    '"${\u0661\u0662 + 1}"'.encode(),
 ]
 
 NUMBERS: list[bytes] = [
