@@ -70,7 +70,7 @@ def _split_torn(path: Path, torn: Path) -> tuple[list[str], bool]:
         try:
             json.loads(raw)
             good.append(raw.decode("utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError):
+        except (ValueError, RecursionError):  # not JSON or UTF-8; a 4300-digit integer; too deep
             if i == len(whole) - 1 and not tail:  # the last line, torn and then ended by a newline
                 tail = raw
             else:
@@ -173,7 +173,7 @@ def _repair(run_dir: Path, force: bool) -> Repair:
     if summary_path.is_file() and not force:
         try:
             status = json.loads(summary_path.read_text(encoding="utf-8")).get("status")
-        except (OSError, json.JSONDecodeError, AttributeError):
+        except (OSError, ValueError, RecursionError, AttributeError):
             status = None
         if status is not None:
             raise MicroalignError(f"{run_dir}: the run ended ({status}): nothing to repair")

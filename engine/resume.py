@@ -59,7 +59,7 @@ def _events(run_dir: Path) -> list[dict[str, Any]]:
     for line in (run_dir / "events.jsonl").read_text(encoding="utf-8").splitlines():
         try:
             out.append(json.loads(line))
-        except json.JSONDecodeError:
+        except (ValueError, RecursionError):  # a line that is not a run's event
             continue
     return out
 
@@ -80,7 +80,7 @@ def resumable(run_dir: Path) -> dict[str, Any]:
         raise MicroalignError(f"{run_dir}: not a run folder (no summary.json, no events.jsonl)")
     try:
         previous = json.loads(summary_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:
         raise MicroalignError(f"{summary_path}: cannot be read: {exc}") from None
     if not isinstance(previous, dict):
         raise MicroalignError(f"{summary_path}: not a run summary")

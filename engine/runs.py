@@ -99,6 +99,8 @@ def _read_summary(run_dir: Path) -> tuple[dict[str, Any] | None, str | None]:
         if not text.strip():
             return None, "summary.json is empty"
         return None, f"summary.json is not valid JSON: {exc}"
+    except (ValueError, RecursionError) as exc:  # an integer of 4300 digits, nesting too deep
+        return None, f"summary.json cannot be read as a run's: {type(exc).__name__}: {str(exc)[:80]}"
     if not isinstance(data, dict) or not isinstance(data.get("status"), str):
         return None, "summary.json holds no run status"
     return data, None
@@ -107,7 +109,7 @@ def _read_summary(run_dir: Path) -> tuple[dict[str, Any] | None, str | None]:
 def _parse(line: bytes) -> dict[str, Any] | None:
     try:
         obj = json.loads(line)
-    except ValueError:  # JSONDecodeError and UnicodeDecodeError
+    except (ValueError, RecursionError):  # not JSON, not UTF-8, an integer of 4300 digits, nested too deep
         return None
     return obj if isinstance(obj, dict) else None
 

@@ -211,3 +211,25 @@ def test_digits_in_an_expression_are_ascii_ones() -> None:
         expr.parse("١٢ + 1")
     with pytest.raises(expr.ExprError, match="unexpected character"):
         expr.parse("vars.x\u2003+ 1")  # an em space is not a space of the language
+
+
+def test_a_record_with_a_deeply_nested_or_huge_number_line_is_read_not_crashed_on(tmp_path: Path) -> None:
+    """``show`` and ``repair`` crashed on such a line (RecursionError; ValueError: 4300 digits)."""
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text("name: r\nsteps:\n  - {id: hi, use: message, with: {text: hi}}\n")
+    out = run_cli("run", str(recipe), "--dry-run", "--json", "--logs", str(tmp_path / "logs"))
+    run_dir = Path(json.loads(out.stdout)["run_dir"])
+    lines = (run_dir / "events.jsonl").read_text().splitlines()
+    lines[2:2] = [
+        '{"t_s":0,"event":"note","x":' + "[" * 5000 + "]" * 5000 + "}",
+        '{"t_s":0,"x":' + "9" * 5000 + "}",
+    ]
+    (run_dir / "events.jsonl").write_text("\n".join(lines) + "\n")
+    shown = run_cli("show", str(run_dir))
+    assert shown.returncode == 0 and "events.jsonl: 2 line(s) are not events" in shown.stdout + shown.stderr
+    (run_dir / "summary.json").unlink()
+    repaired = run_cli("repair", str(run_dir))
+    assert repaired.returncode == 1 and "Traceback" not in repaired.stderr
+    assert (
+        f"{run_dir}/events.jsonl:3: not JSON: this is not a run's own file, not repairing" in repaired.stderr
+    )
