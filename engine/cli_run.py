@@ -61,6 +61,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from microalign.engine.console import Console, print_result
     from microalign.engine.control import RunControl, Terminal
+    from microalign.engine.errors import MicroalignError
     from microalign.engine.load import load_recipe
     from microalign.engine.observe import Observers
     from microalign.engine.run import RecordingOptions
@@ -116,7 +117,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         control=control,
         plan_ahead=(report.plan, report.asked) if report is not None else None,
     )
-    result = runner.run()
+    try:
+        result = runner.run()
+    except MicroalignError as exc:  # no record was made (its folder could not be): still one JSON answer
+        if args.json:
+            print(
+                json.dumps(
+                    {
+                        "run_dir": None,
+                        "status": "error",
+                        "error": {"kind": type(exc).__name__, "message": str(exc)},
+                    }
+                )
+            )
+        raise
     s = result.summary
     if args.json:
         keys = ("run_dir", "status", "outputs", "steps", "truth", "error", "record_error")

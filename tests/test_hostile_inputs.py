@@ -233,3 +233,17 @@ def test_a_record_with_a_deeply_nested_or_huge_number_line_is_read_not_crashed_o
     assert (
         f"{run_dir}/events.jsonl:3: not JSON: this is not a run's own file, not repairing" in repaired.stderr
     )
+
+
+def test_json_answers_even_when_no_run_folder_can_be_made(tmp_path: Path) -> None:
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text("name: r\nsteps:\n  - {id: hi, use: message, with: {text: hi}}\n")
+    (tmp_path / "file").write_text("")
+    out = run_cli("run", str(recipe), "--dry-run", "--json", "--logs", str(tmp_path / "file" / "logs"))
+    assert out.returncode == 1
+    answer = json.loads(out.stdout)
+    assert answer["status"] == "error" and answer["run_dir"] is None
+    assert (
+        answer["error"]["message"]
+        == f"cannot create a run folder under {tmp_path / 'file' / 'logs'}: Not a directory"
+    )
