@@ -27,59 +27,15 @@ from microalign.engine.repair import repair_run
 MICROALIGN = Path(sys.executable).parent / "microalign"
 FULL = r"No space left on device \(the disk is full: free some space\)"
 
-PROBE = '''
-"""A focus stage that notes every open, stop and close in a file outside the record."""
-from pydantic import BaseModel, ConfigDict
-from microalign.engine import DeviceContext, device, hookimpl
-
-
-class ProbeParams(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    log: str
-
-
-@device("probe.stage", params=ProbeParams, simulated=True)
-class ProbeStage:
-    def __init__(self, params: ProbeParams, ctx: DeviceContext) -> None:
-        self._log, self._name, self._z = params.log, ctx.name, 0.0
-
-    def _note(self, what: str) -> None:
-        with open(self._log, "a") as f:
-            f.write(f"{self._name} {what}\\n")
-
-    def open(self) -> None:
-        self._note("open")
-
-    def stop(self) -> None:
-        self._note("stop")
-
-    def close(self) -> None:
-        self._note("close")
-
-    def move_to(self, position_um: float) -> None:
-        self._z = position_um
-
-    def position_um(self) -> float:
-        return self._z
-
-    def limits_um(self) -> tuple[float, float]:
-        return (-1000.0, 1000.0)
-
-
-@hookimpl
-def microalign_register_devices(register):
-    register(ProbeStage)
-'''
-
 RECIPE = """
 name: fill_the_disk
 devices:
   bench: {{use: sim.bench}}
   cam: {{use: sim.camera, with: {{camera: L}}}}
   focus: {{use: sim.focus_stage, with: {{camera: L}}}}
-  probe_a: {{use: probe.stage, with: {{log: {log}}}}}
-  probe_b: {{use: probe.stage, with: {{log: {log}}}}}
-  probe_c: {{use: probe.stage, with: {{log: {log}}}}}
+  probe_a: {{use: toy.stage, with: {{journal: {log}}}}}
+  probe_b: {{use: toy.stage, with: {{journal: {log}}}}}
+  probe_c: {{use: toy.stage, with: {{journal: {log}}}}}
 steps:
   - {{id: sharp, use: focus, with: {{camera: cam, stage: focus, range_um: 30, max_frames: 8}}}}
   - id: survey
@@ -96,7 +52,7 @@ outputs:
 INNER = """
 set -u
 mount -t tmpfs -o size="$SIZE" none "$MNT" || exit 97
-"$MICROALIGN" -p diskprobe run "$RECIPE" --dry-run --json $EXTRA --logs "$MNT/logs" > "$OUT/stdout" 2> "$OUT/stderr"
+"$MICROALIGN" -p toy_plugin run "$RECIPE" --dry-run --json $EXTRA --logs "$MNT/logs" > "$OUT/stdout" 2> "$OUT/stderr"
 echo $? > "$OUT/rc"
 run=$(ls -d "$MNT"/logs/*/ 2>/dev/null | head -1)
 if [ -n "$run" ]; then
@@ -124,14 +80,13 @@ def full_disk_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     if not _namespaces_work():
         pytest.skip("unshare cannot mount a tmpfs here (no user namespaces)")
     base = tmp_path_factory.mktemp("diskfull")
-    (base / "diskprobe.py").write_text(PROBE)
     out: dict[str, Path] = {}
     for size, extra in (("200k", "--no-rrd"), ("3m", "--no-rrd"), ("12m", "")):
         case = base / size
         (case / "mnt").mkdir(parents=True)
         (case / "recipe.yaml").write_text(RECIPE.format(log=case / "probe.log"))
         env = os.environ | {
-            "PYTHONPATH": str(base),
+            "PYTHONPATH": str(ROOT / "tests" / "plugins"),  # toy.stage: a journal of open, stop, close
             "SIZE": size,
             "MNT": str(case / "mnt"),
             "OUT": str(case),
@@ -287,6 +242,3 @@ def test_repair_on_a_full_disk_says_so(tmp_path: Path) -> None:
     ):
         repair_run(run_dir)
     assert not (run_dir / "summary.json").exists() and not (run_dir / "summary.json.tmp").exists()
-
-
-del ROOT  # the fixtures above need nothing from the checkout

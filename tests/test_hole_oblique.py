@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -25,15 +24,10 @@ import pytest
 from support import ROOT
 
 from microalign.devices.sim.params import PAPER_ROTATIONS, nearest_rotation
-from microalign.engine.load import load_recipe
-from microalign.engine.observe import Observers
-from microalign.engine.run import RecordingOptions
-from microalign.engine.runner import Runner
 
 sys.path.insert(0, str(ROOT / "tests" / "sim"))
 from simhelpers import build_rig
-
-PAPER = ROOT / "recipes" / "calibration" / "paper.yaml"
+from test_steps_pipeline import run as run_recipe
 
 BOUND_PX = 0.15
 """What the centre may be off. On this bench, over three hole directions and noise seeds per
@@ -79,16 +73,7 @@ def _rim_centre(plugins, tmp_path: Path, tilt: float, azimuth: float, seed: int,
           {{points: "${{rim_points_L.points_px}}", model: ellipse, camera: cam_L, calibration: L,
            ransac_threshold_um: 0.3, expected_radius_um: 10, expected_tilt_deg: {tilt}}}
     """
-    path = tmp_path / "r.yaml"
-    path.write_text(f"name: oblique\ncalibration: {PAPER}\n" + textwrap.dedent(body))
-    result = Runner(
-        load_recipe(path, plugins.registry, ()),
-        Observers(plugins.pm),
-        dry_run=True,
-        logs_dir=tmp_path / "logs",
-        recording=RecordingOptions(enabled=False),
-        recipe_dir=tmp_path,
-    ).run()
+    result = run_recipe(tmp_path, plugins, body)
     assert result.status == "succeeded", result.summary["error"]
     summary = result.summary
     found = np.asarray(summary["steps"]["rim_L"]["center_px"])
