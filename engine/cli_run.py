@@ -95,8 +95,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         serve=True,
     )
     refuse_unanswerable(compiled, dry_run, control)  # before the pre-flight opens anything
-    report = _preflight(args, compiled, plugins, recipe_dir) if resume is None else None
     logs = args.logs or Path(os.environ.get("MICROALIGN_LOGS", "logs"))
+    report = _preflight(args, compiled, plugins, recipe_dir, logs) if resume is None else None
     console = None
     if not args.json:
         console = Console()
@@ -148,7 +148,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return {"succeeded": EXIT_OK, "aborted": EXIT_ABORTED}.get(result.status, EXIT_FAILED)
 
 
-def _preflight(args: argparse.Namespace, compiled: Any, plugins: Any, recipe_dir: Path) -> Any:
+def _preflight(args: argparse.Namespace, compiled: Any, plugins: Any, recipe_dir: Path, logs: Path) -> Any:
     """A real run's pre-flight (see engine/preflight.py): refuse the run on a violation; return
     the report (None when there is none): the real devices' limits, which the real run checks
     on every move too, and the plan that ``confirm`` steps show."""
@@ -164,7 +164,7 @@ def _preflight(args: argparse.Namespace, compiled: Any, plugins: Any, recipe_dir
             file=sys.stderr,
         )
         return None
-    report = preflight(compiled, plugins, recipe_dir)
+    report = preflight(compiled, plugins, recipe_dir, logs)
     if report.violation:
         raise MicroalignError(
             f"pre-flight on the simulated bench: {report.violation}. No device was opened "

@@ -14,6 +14,8 @@ and the real run checks every move again before it is sent.
 
 from __future__ import annotations
 
+import os
+import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,11 +80,20 @@ def real_limits(compiled: Compiled, recipe_dir: Path) -> tuple[dict[str, Any], l
     return limits, notes
 
 
-def preflight(compiled: Compiled, plugins: Plugins, recipe_dir: Path) -> Preflight:
-    """Dry-run ``compiled`` on its fakes with the real devices' limits checked on every move."""
+def preflight(
+    compiled: Compiled, plugins: Plugins, recipe_dir: Path, scratch: Path | None = None
+) -> Preflight:
+    """Dry-run ``compiled`` on its fakes with the real devices' limits checked on every move.
+
+    Its throw-away record goes in ``scratch`` (the run's logs folder; the system's temporary
+    folder without one) as ``.preflight-PID-*``, removed at the end; one left by a process that
+    was killed is removed by the next pre-flight there."""
     limits, notes = real_limits(compiled, recipe_dir)
     report = Preflight(notes=notes, limits=limits)
-    with tempfile.TemporaryDirectory(prefix="microalign-preflight-") as tmp:
+    if scratch is not None:
+        scratch.mkdir(parents=True, exist_ok=True)
+        _remove_orphans(scratch)
+    with tempfile.TemporaryDirectory(prefix=f".preflight-{os.getpid()}-", dir=scratch) as tmp:
         runner = Runner(
             compiled,
             Observers(plugins.pm, on_error=lambda msg: None),
@@ -102,6 +113,20 @@ def preflight(compiled: Compiled, plugins: Plugins, recipe_dir: Path) -> Preflig
         else:
             report.problem = str(error.get("message") or result.status)
     return report
+
+
+def _remove_orphans(scratch: Path) -> None:
+    """Remove the pre-flight folders of processes that no longer run (killed mid pre-flight)."""
+    for folder in scratch.glob(".preflight-*-*"):
+        pid = folder.name.split("-")[1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(folder, ignore_errors=True)
+        except PermissionError:  # another user's live process
+            continue
 
 
 def format_plan(plan: list[dict[str, Any]]) -> str:

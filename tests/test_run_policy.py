@@ -411,3 +411,19 @@ def test_time_paused_inside_a_step_does_not_count_against_its_timeout(tmp_path, 
     (paused,) = of(events, "paused")
     assert paused["at"] == "in step 'equator_L'"
     assert summary["control"]["paused_s"] >= 1.5
+
+
+def test_the_preflights_record_stays_in_the_logs_folder_and_a_killed_ones_is_removed(
+    tmp_path, plugins
+) -> None:
+    """A pre-flight killed with SIGKILL left its folder in the system's temporary folder; it now
+    lives in the logs folder, and the next pre-flight removes one whose process is gone."""
+    logs = tmp_path / "logs"
+    orphan = logs / ".preflight-999999999-abcd"  # no such process
+    (orphan / "run").mkdir(parents=True)
+    live = logs / f".preflight-{os.getppid()}-efgh"  # a process that runs: left alone
+    live.mkdir()
+    compiled = load_recipe(recipe(tmp_path, CONFIRM), plugins.registry, [])
+    report = preflight(compiled, plugins, tmp_path, logs)
+    assert [m["step"] for m in report.plan] == ["nudge", "back"]
+    assert sorted(p.name for p in logs.iterdir()) == [live.name]
