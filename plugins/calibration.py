@@ -237,6 +237,12 @@ def _deviation_deg(rot: np.ndarray[Any, np.dtype[np.float64]]) -> float:
     return math.degrees(math.asin(min(1.0, max(dots))))
 
 
+SCALE_RANGE = (1e-3, 1e3)
+"""Plausible um per pixel: from 1 nm (beyond any optical microscope) to 1 mm per pixel."""
+MAX_PRINCIPAL_PX = 1e6
+"""The principal point lies within a million pixels of the image's corner."""
+
+
 def _camera(
     name: str, spec: _Camera, src: Located, diag: Diagnostics, warnings: list[str], as_written: bool
 ) -> CameraModel | None:
@@ -253,6 +259,25 @@ def _camera(
                 src.error(
                     ("cameras", name, "scale_um_per_px", i),
                     f"camera {name!r}: scale_um_per_px[{i}] ({_AXES[i]}) must be > 0 um/px, got {k:g}",
+                )
+            )
+            ok = False
+        elif not SCALE_RANGE[0] <= k <= SCALE_RANGE[1]:
+            diag.extend(
+                src.error(
+                    ("cameras", name, "scale_um_per_px", i),
+                    f"camera {name!r}: scale_um_per_px[{i}] ({_AXES[i]}) = {k:g} um/px is not a microscope's "
+                    f"(expected {SCALE_RANGE[0]:g} .. {SCALE_RANGE[1]:g}: a unit or a typo?)",
+                )
+            )
+            ok = False
+    for i, c in enumerate(spec.principal_point_px or ()):
+        if not abs(c) <= MAX_PRINCIPAL_PX:
+            diag.extend(
+                src.error(
+                    ("cameras", name, "principal_point_px", i),
+                    f"camera {name!r}: principal_point_px[{i}] = {c:g} px lies beyond any sensor "
+                    f"(at most {MAX_PRINCIPAL_PX:g} px from the corner)",
                 )
             )
             ok = False

@@ -142,7 +142,7 @@ def test_save_and_load_round_trip(source: Path, tmp_path: Path) -> None:
 
 def test_saving_text_that_needs_quoting(tmp_path: Path) -> None:
     cal = Calibration(
-        cameras={"left cam": CameraModel("left cam", np.eye(3), (1e-5, 2.5), (0.0, -1.5))},
+        cameras={"left cam": CameraModel("left cam", np.eye(3), (1.5e-3, 2.5), (0.0, -1.5))},
         made=CalibrationInfo(
             when="2024-01-02", how='a "quoted": value, with µ and #', residuals_px={"left cam": 0.1}
         ),
@@ -216,3 +216,36 @@ def test_validate_and_run_refuse_a_recipe_whose_calibration_is_broken(tmp_path) 
         )
         assert "Traceback" not in res.stderr
     assert not (tmp_path / "logs").exists()
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        (
+            "scale_um_per_px: [0.310, 0.313]",
+            "scale_um_per_px: [1.0e-300, 0.313]",
+            "26:23: camera 'L': scale_um_per_px[0] (k_x, along u) = 1e-300 um/px is not a microscope's "
+            "(expected 0.001 .. 1000: a unit or a typo?)",
+        ),
+        (
+            "scale_um_per_px: [0.310, 0.313]",
+            "scale_um_per_px: [0.310, 310000]",
+            "26:30: camera 'L': scale_um_per_px[1] (k_y, along v) = 310000 um/px is not a microscope's",
+        ),
+        (
+            "principal_point_px: null",
+            "principal_point_px: [1.0e300, 5]",
+            "27:26: camera 'L': principal_point_px[0] = 1e+300 px lies beyond any sensor",
+        ),
+    ],
+)
+def test_implausible_scales_and_principal_points_are_refused(
+    tmp_path: Path, old: str, new: str, message: str
+) -> None:
+    """Accepted, they made numpy warn of overflows on stderr (under --json too) and gave nonsense."""
+    text = (ROOT / "recipes" / "calibration" / "paper.yaml").read_text()
+    path = tmp_path / "cal.yaml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(RecipeError) as info:
+        load_calibration(path)
+    assert f"{path}:{message}" in str(info.value)

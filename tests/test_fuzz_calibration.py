@@ -281,9 +281,9 @@ def assert_valid(cal: Calibration, as_written: bool, workdir: Path) -> None:
         assert rot.shape == (3, 3) and np.isfinite(rot).all(), name
         assert float(np.max(np.abs(rot.T @ rot - np.eye(3)))) <= tol, (name, rot)
         assert float(np.linalg.det(rot)) > 0, (name, rot)
-        assert all(math.isfinite(k) and k > 0 for k in cam.scale_um_per_px), (name, cam.scale_um_per_px)
+        assert all(1e-3 <= k <= 1e3 for k in cam.scale_um_per_px), (name, cam.scale_um_per_px)  # plausible
         if cam.principal_point_px is not None:
-            assert all(math.isfinite(v) for v in cam.principal_point_px), name
+            assert all(abs(v) <= 1e6 for v in cam.principal_point_px), name
     if as_written:
         return
     again = workdir / "saved.yaml"
