@@ -330,6 +330,7 @@ class Runner(RunDevices, RunPolicy):
             ask=(lambda question, details: self.ask(info, question, details)) if asks else None,
             upcoming=(lambda: self.upcoming(info)) if asks else None,
         )
+        self.check_record()  # a write that failed after the last step (its step_finished, a frame)
         extra = {"attempt": attempt} if attempt > 1 else {}
         self.record.event(
             "step_started",
