@@ -253,34 +253,33 @@ def _camera(
         err = src.error(where, message)
         diag.extend(err)
         ok = False
+    faults: list[tuple[Path_, str]] = []  # (where, what) of each implausible number
     for i, k in enumerate(spec.scale_um_per_px):
+        at: Path_ = ("cameras", name, "scale_um_per_px", i)
         if not k > 0:
-            diag.extend(
-                src.error(
-                    ("cameras", name, "scale_um_per_px", i),
-                    f"camera {name!r}: scale_um_per_px[{i}] ({_AXES[i]}) must be > 0 um/px, got {k:g}",
-                )
+            faults.append(
+                (at, f"camera {name!r}: scale_um_per_px[{i}] ({_AXES[i]}) must be > 0 um/px, got {k:g}")
             )
-            ok = False
         elif not SCALE_RANGE[0] <= k <= SCALE_RANGE[1]:
-            diag.extend(
-                src.error(
-                    ("cameras", name, "scale_um_per_px", i),
+            faults.append(
+                (
+                    at,
                     f"camera {name!r}: scale_um_per_px[{i}] ({_AXES[i]}) = {k:g} um/px is not a microscope's "
                     f"(expected {SCALE_RANGE[0]:g} .. {SCALE_RANGE[1]:g}: a unit or a typo?)",
                 )
             )
-            ok = False
     for i, c in enumerate(spec.principal_point_px or ()):
         if not abs(c) <= MAX_PRINCIPAL_PX:
-            diag.extend(
-                src.error(
+            faults.append(
+                (
                     ("cameras", name, "principal_point_px", i),
                     f"camera {name!r}: principal_point_px[{i}] = {c:g} px lies beyond any sensor "
                     f"(at most {MAX_PRINCIPAL_PX:g} px from the corner)",
                 )
             )
-            ok = False
+    for at, message in faults:
+        diag.extend(src.error(at, message))
+        ok = False
     if not ok:
         return None
     defect = float(np.max(np.abs(rot.T @ rot - np.eye(3))))
