@@ -30,7 +30,7 @@ SLOW = ["--set", "devices.cam_R.with.frame_time_s=0.05", "--set", "devices.cam_L
 
 def bench_checkpoint() -> dict[str, float]:
     """Nanoseconds per safe point of a running run (the cost every frame pays)."""
-    from microalign.engine.control import RunControl
+    from microalign.engine.testing import RunControl
 
     control = RunControl()
     n = 200_000
@@ -45,17 +45,17 @@ def bench_checkpoint() -> dict[str, float]:
 
 def bench_roundtrip() -> dict[str, float]:
     """Milliseconds for ``status`` over the control socket (client connect to reply)."""
-    from microalign.engine.control import RunControl
-    from microalign.engine.ctl import ControlServer, request
+    from microalign.engine.testing import ControlServer, RunControl, answer, ctl
 
     with tempfile.TemporaryDirectory(prefix="microalign-bench-ctl-") as tmp:
-        server = ControlServer(Path(tmp), RunControl().handle)
+        control = RunControl()
+        server = ControlServer(Path(tmp), lambda request: answer(control, request))
         server.start()
         try:
             times = []
             for _ in range(200):
                 t0 = time.perf_counter()
-                request(Path(tmp), "status")
+                ctl(Path(tmp), "status")
                 times.append(time.perf_counter() - t0)
         finally:
             server.close()
@@ -63,7 +63,7 @@ def bench_roundtrip() -> dict[str, float]:
 
 
 def _start(logs: Path) -> subprocess.Popen[bytes]:
-    args = [sys.executable, "-m", "microalign.engine.cli", "run", str(ALIGN), "--dry-run", *SLOW]
+    args = [sys.executable, "-m", "microalign.engine", "run", str(ALIGN), "--dry-run", *SLOW]
     args += ["--no-rrd", "--no-frames", "--logs", str(logs)]
     return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
 
@@ -81,7 +81,7 @@ def _run_dir(logs: Path) -> Path:
 
 def bench_cycles(cycles: int = 10) -> dict[str, float]:
     """Pause latency, and the outputs after ``cycles`` pause/resume cycles against a run left alone."""
-    from microalign.engine.ctl import request
+    from microalign.engine.testing import ctl as request
 
     with tempfile.TemporaryDirectory(prefix="microalign-bench-cycles-") as tmp:
         ref_logs, logs = Path(tmp) / "ref", Path(tmp) / "cycled"

@@ -76,19 +76,10 @@ def scenes(
 
 
 def _run(recipe: Path, sets: list[str], logs: Path, plugins: Any) -> Any:
-    from microalign.engine.load import load_recipe
-    from microalign.engine.observe import Observers
-    from microalign.engine.run import RecordingOptions
-    from microalign.engine.runner import Runner
+    from microalign.engine import RealClock
+    from microalign.engine.testing import run_recipe
 
-    compiled = load_recipe(recipe, plugins.registry, sets)
-    return Runner(
-        compiled,
-        Observers(plugins.pm),
-        dry_run=True,
-        logs_dir=logs,
-        recording=RecordingOptions(enabled=False),
-    ).run()
+    return run_recipe(recipe, sets, plugins=plugins, logs_dir=logs, clock=RealClock())
 
 
 class _RenderClock:
@@ -122,7 +113,7 @@ def run_scene(
 ) -> dict[str, Any]:
     """Run the alignment recipe on one scene (recording off); the figures judged on truth.
     ``extra_sets`` are further ``--set`` overrides (an image family's)."""
-    from microalign.engine.plugins import load_plugins
+    from microalign.engine import load_plugins
 
     with _RenderClock() as render:
         t0 = time.perf_counter()
@@ -150,7 +141,7 @@ def run_scene(
 
 
 def bench_pipeline(n: int = 20) -> dict[str, Any]:
-    from microalign.engine.plugins import load_plugins
+    from microalign.engine import load_plugins
 
     plugins = load_plugins()
     logs = scratch("microalign-bench-pipeline-")
@@ -274,9 +265,7 @@ detectors'."""
 def bench_families(n: int = 20) -> dict[str, Any]:
     """Per image family, ``n`` scenes of the same kind as :func:`bench_pipeline`'s (another
     master seed): pose error mean and max, the worst true residual, failed scenes."""
-    from microalign.engine.diagnostics import RecipeError
-    from microalign.engine.load import load_recipe
-    from microalign.engine.plugins import load_plugins
+    from microalign.engine import RecipeError, load_plugins, load_recipe
 
     plugins = load_plugins()
     logs = scratch("microalign-bench-families-")
@@ -457,7 +446,7 @@ def run_selfcal(cs: CalScene, logs: Path, plugins: Any) -> dict[str, Any]:
 
 
 def bench_selfcal(n: int = 20) -> dict[str, Any]:
-    from microalign.engine.plugins import load_plugins
+    from microalign.engine import load_plugins
 
     plugins = load_plugins()
     logs = scratch("microalign-bench-selfcal-")

@@ -45,8 +45,7 @@ def bench_position_reads() -> dict[str, float]:
         SimManipulator,
         SimManipulatorParams,
     )
-    from microalign.engine.clock import RealClock
-    from microalign.engine.context import DeviceContext
+    from microalign.engine import DeviceContext, RealClock
 
     devices: dict[str, object] = {}
 

@@ -13,8 +13,7 @@ from pathlib import Path
 
 from microalign.devices.sim.params import BenchParams
 from microalign.devices.sim.plugins import SimBench, SimCamera, SimFocusStage
-from microalign.engine.clock import FakeClock
-from microalign.engine.context import DeviceContext
+from microalign.engine import DeviceContext, FakeClock
 
 
 def bench_render(rounds: int = 4) -> dict[str, float]:

@@ -79,14 +79,16 @@ def sample() -> Sample:
 def run_once(seed: int, logs: Path, plugins: Any, sets: tuple[str, ...] = ()) -> tuple[str | None, float]:
     """One recorded dry run of the alignment recipe, its folder deleted afterwards: ``(None,
     seconds)`` if it succeeded and aligned, else ``(why, seconds)``."""
-    from microalign.engine.load import load_recipe
-    from microalign.engine.observe import Observers
-    from microalign.engine.run import RecordingOptions
-    from microalign.engine.runner import Runner
+    from microalign.engine import RealClock, RecordingOptions
+    from microalign.engine.testing import make_runner
 
-    compiled = load_recipe(RECIPE, plugins.registry, [f"vars.seed={seed}", *sets])
-    runner = Runner(
-        compiled, Observers(plugins.pm), dry_run=True, logs_dir=logs, recording=RecordingOptions()
+    runner = make_runner(
+        RECIPE,
+        [f"vars.seed={seed}", *sets],
+        plugins=plugins,
+        logs_dir=logs,
+        clock=RealClock(),
+        recording=RecordingOptions(),
     )
     t0 = time.perf_counter()
     result = runner.run()
@@ -112,7 +114,7 @@ def _slope(ys: list[float]) -> float:
 def bench_soak(runs: int = 200, warmup: int = 5, every: int = 10) -> dict[str, Any]:
     """``runs`` consecutive recorded dry runs (the first ``warmup`` of them warm-up); the
     figures of the module docstring. Progress every ``every`` runs on stderr."""
-    from microalign.engine.plugins import load_plugins
+    from microalign.engine import load_plugins
 
     if not 0 < warmup < runs:
         raise ValueError(f"need 0 < warmup ({warmup}) < runs ({runs})")

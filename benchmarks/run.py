@@ -34,24 +34,15 @@ def _recipe(path: Path, use: str, n: int) -> Path:
 def engine_overhead() -> dict[str, float]:
     from bench_plugin import measure, noop
 
-    from microalign.engine.context import StepContext, StepLogger
-    from microalign.engine.load import load_recipe
-    from microalign.engine.observe import Observers
-    from microalign.engine.plugins import load_plugins
-    from microalign.engine.run import RecordingOptions, StepInfo
-    from microalign.engine.runner import Runner
+    from microalign.engine import RealClock, StepContext, StepInfo, StepLogger, load_plugins
+    from microalign.engine.testing import make_runner
 
     plugins = load_plugins(["bench_plugin"])
     tmp = scratch("microalign-bench-")
 
     def engine(use: str, n: int) -> float:
-        compiled = load_recipe(_recipe(tmp / f"{use}.yaml", use, n), plugins.registry)
-        runner = Runner(
-            compiled,
-            Observers(plugins.pm),
-            dry_run=True,
-            logs_dir=tmp / "logs",
-            recording=RecordingOptions(enabled=False),
+        runner = make_runner(
+            _recipe(tmp / f"{use}.yaml", use, n), plugins=plugins, logs_dir=tmp / "logs", clock=RealClock()
         )
         t0 = time.perf_counter()
         result = runner.run()

@@ -31,12 +31,21 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from microalign.engine.context import DeviceContext
-from microalign.engine.errors import DeviceError, DeviceFault, LimitError, MicroalignError
+from microalign.engine import (
+    DEVICES,
+    FRAMES_INDEX,
+    DeviceContext,
+    DeviceError,
+    DeviceFault,
+    DeviceRef,
+    FileRefused,
+    LimitError,
+    MicroalignError,
+    device,
+    read_limited,
+)
 from microalign.engine.hookspecs import hookimpl
 from microalign.engine.protocols import Frame, Stacking
-from microalign.engine.registry import DeviceRef, device
-from microalign.engine.source import FileRefused, read_limited
 
 __all__ = ["FrameEntry", "FrameSet", "read_frame_set", "replay_devices"]
 
@@ -142,9 +151,9 @@ def _check_description(header: Path, name: str, entry: Any) -> None:
 def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
     """The entries of ``folder/frames.jsonl`` and the ``devices`` of ``devices.json`` (empty if
     absent); :class:`FrameSetError` names the file, line and field of the first problem."""
-    index = folder / "frames.jsonl"
+    index = folder / FRAMES_INDEX
     if not index.exists():
-        raise FrameSetError(f"{folder}: not a frame set (no frames.jsonl)")
+        raise FrameSetError(f"{folder}: not a frame set (no {FRAMES_INDEX})")
     entries: list[FrameEntry] = []
     text = _read_small(index, MAX_INDEX_BYTES).decode("utf-8", errors="replace").splitlines()
     for n, raw in enumerate(text, 1):
@@ -182,7 +191,7 @@ def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
     if not entries:
         raise FrameSetError(f"{index}: no frames")
     devices: dict[str, Any] = {}
-    header = folder / "devices.json"
+    header = folder / DEVICES
     if header.exists():
         try:
             loaded = json.loads(_read_small(header, MAX_HEADER_BYTES).decode("utf-8", errors="replace"))
@@ -382,7 +391,7 @@ class FrameSet:
             self._name,
             f"frame of {camera!r}",
             None,
-            f"no recorded frame near the positions held: the nearest ({entry.file.name}, frames.jsonl "
+            f"no recorded frame near the positions held: the nearest ({entry.file.name}, {FRAMES_INDEX} "
             f"line {entry.line}) has {key} at {entry.state[key]}, {d:.3g} away from {_show(self.positions[key])} "
             f"({name} {value:g}); the set was not recorded where this recipe looks",
         )
@@ -410,7 +419,7 @@ class FrameSet:
                 if unit == "um" and far.distance > _DOF_FRACTION * dof:
                     warnings.append(
                         f"camera {camera!r} was served a frame {far.distance:.3g} um from where {key} was held: "
-                        f"{far.entry.file.name} (frames.jsonl line {far.entry.line}), recorded at "
+                        f"{far.entry.file.name} ({FRAMES_INDEX} line {far.entry.line}), recorded at "
                         f"{_show(far.recorded)} um for {_show(far.asked)} um, more than a quarter of the depth of field "
                         f"({dof:g} um); results from such frames are no finer than that (record the set more "
                         "densely there, or refuse such frames with max_distance_um)"
@@ -536,7 +545,7 @@ class FilesCamera(_FromSet):
         import cv2
         import numpy as np
 
-        where = f"{entry.file} (frames.jsonl line {entry.line})"
+        where = f"{entry.file} ({FRAMES_INDEX} line {entry.line})"
         try:
             data = read_limited(entry.file, MAX_FRAME_BYTES)
         except FileRefused as exc:

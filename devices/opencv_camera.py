@@ -34,11 +34,9 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-from microalign.engine.context import DeviceContext
-from microalign.engine.errors import DeviceFault, TransportError
+from microalign.engine import DeviceContext, DeviceFault, TransportError, device
 from microalign.engine.hookspecs import hookimpl
 from microalign.engine.protocols import Frame
-from microalign.engine.registry import device
 
 if TYPE_CHECKING:  # OpenCV and numpy load when the camera opens, not on validation
     import cv2

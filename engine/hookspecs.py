@@ -22,9 +22,8 @@ from typing import TYPE_CHECKING, Any
 import pluggy
 
 if TYPE_CHECKING:
-    from microalign.engine.context import EmulatorOptions
-    from microalign.engine.registry import DeviceType, StepType
-    from microalign.engine.run import ControlEvent, RunInfo, StepInfo, StepResult
+    from microalign.engine._core.events import ControlEvent, RepairedFile, RunInfo, StepInfo, StepResult
+    from microalign.engine._core.registry import DeviceType, StepType
     from microalign.engine.values import GrabbedFrame, LoggedValue
 
 hookspec = pluggy.HookspecMarker("microalign")
@@ -43,11 +42,13 @@ def microalign_register_devices(register: Callable[[DeviceType | type], None]) -
 
 @hookspec
 def microalign_register_emulators(
-    register: Callable[[str, str, Callable[[EmulatorOptions], Any]], None],
+    register: Callable[[str, str, Callable[[Any], Any]], None],
 ) -> None:
     """Register wire-protocol emulators for ``microalign emulate NAME``: call
     ``register(name, description, start)``; ``start(options)`` serves on a pseudo-terminal and
-    returns an object with ``path`` (the port) and ``close()``."""
+    returns an object with ``path`` (the port) and ``close()``. ``options`` is the command's
+    ``EmulatorOptions`` (:mod:`microalign.devices.serial.emulate`): faults, the bench's
+    seed, homing, the time scale, and a dict shared by the emulators of one command."""
 
 
 @hookspec(firstresult=True)
@@ -60,8 +61,16 @@ def microalign_replay_devices(frames_dir: Path) -> dict[str, dict[str, Any]] | N
 @hookspec
 def microalign_check_calibration(path: Path) -> None:
     """Check a recipe's calibration file before any device opens (``validate`` and ``run``);
-    raise :class:`~microalign.engine.diagnostics.RecipeError` with every problem, located. The
+    raise :class:`~microalign.engine._core.errors.RecipeError` with every problem, located. The
     engine does not read calibration files: the plugin that defines their format does."""
+
+
+@hookspec
+def microalign_repair_record(run_dir: Path) -> RepairedFile | None:
+    """``microalign repair`` on a killed run's folder: make whole the file this plugin writes
+    into the record (the recorder: ``run.rrd``), keeping the original, and say what was found
+    and done; None if the plugin wrote nothing there. Called after the engine has made its own
+    files whole (events, frames) and before it writes the summary."""
 
 
 @hookspec

@@ -28,7 +28,7 @@ vector ``k_x du n + k_y dv o`` um (Eq. 1).
 Checks (every problem is reported at once as ``FILE:LINE:COL: message``):
 
 - unknown keys, missing keys, wrong types and non-finite numbers (the YAML is parsed by
-  :func:`microalign.engine.source.load_file`: no tags, no duplicate keys);
+  :func:`microalign.engine.load_file`: no tags, no duplicate keys);
 - each rotation is 3x3 with columns orthonormal within :data:`ORTHONORMAL_TOLERANCE` (the
   largest entry of ``|R^T R - I|``) and a positive determinant; otherwise an error at that
   camera's rotation names the camera and the columns at fault;
@@ -55,10 +55,16 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from microalign.engine import hookimpl
-from microalign.engine.diagnostics import Diagnostics
-from microalign.engine.located_errors import model_keys, report_validation, validate_strict
-from microalign.engine.source import Located, Path_, load_file
+from microalign.engine import (
+    DataPath,
+    Diagnostics,
+    Located,
+    hookimpl,
+    load_file,
+    model_keys,
+    report_validation,
+    validate_strict,
+)
 from microalign.plugins.geometry.camera import CameraModel, nearest_rotation
 
 __all__ = [
@@ -189,7 +195,7 @@ class Calibration:
         return self.cameras[left], self.cameras[right]
 
 
-def _fields_at(data: Any, path: Path_) -> list[str] | None:
+def _fields_at(data: Any, path: DataPath) -> list[str] | None:
     if path == ():
         return model_keys(_File)
     if path == ("made",):
@@ -253,9 +259,9 @@ def _camera(
         err = src.error(where, message)
         diag.extend(err)
         ok = False
-    faults: list[tuple[Path_, str]] = []  # (where, what) of each implausible number
+    faults: list[tuple[DataPath, str]] = []  # (where, what) of each implausible number
     for i, k in enumerate(spec.scale_um_per_px):
-        at: Path_ = ("cameras", name, "scale_um_per_px", i)
+        at: DataPath = ("cameras", name, "scale_um_per_px", i)
         if not k > 0:
             faults.append(
                 (at, f"camera {name!r}: scale_um_per_px[{i}] ({_AXES[i]}) must be > 0 um/px, got {k:g}")
@@ -316,7 +322,7 @@ def load_calibration(path: str | Path, *, as_written: bool = False) -> Calibrati
     their nearest rotation: only to reproduce figures computed with such matrices (the paper's
     error examples in docs/method.md use its matrices as printed).
 
-    Raises :class:`~microalign.engine.diagnostics.RecipeError` with every problem found, each
+    Raises :class:`~microalign.engine.RecipeError` with every problem found, each
     as ``FILE:LINE:COL: message``."""
     src = load_file(path)
     diag = Diagnostics()

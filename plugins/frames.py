@@ -24,8 +24,7 @@ import threading
 from collections.abc import Mapping
 from typing import Any
 
-from microalign.engine import hookimpl
-from microalign.engine.run import RunInfo, StepInfo
+from microalign.engine import DEVICES, FRAMES_DIR, FRAMES_INDEX, RunInfo, StepInfo, hookimpl
 from microalign.engine.values import GrabbedFrame
 
 __all__ = ["FORMAT"]
@@ -41,13 +40,13 @@ class _Writer:
     """One run's frames folder and its writer thread."""
 
     def __init__(self, run: RunInfo) -> None:
-        self.folder = run.run_dir / "frames"
+        self.folder = run.run_dir / FRAMES_DIR
         self.folder.mkdir(exist_ok=True)
         header = {"format": FORMAT, "run_id": run.run_id, "recipe": run.recipe_name, "devices": run.devices}
-        (self.folder / "devices.json").write_text(json.dumps(header, indent=2, default=str) + "\n")
+        (self.folder / DEVICES).write_text(json.dumps(header, indent=2, default=str) + "\n")
         if run.calibration is not None and run.calibration.is_file():
             shutil.copyfile(run.calibration, self.folder / "calibration.yaml")
-        self.index = open(self.folder / "frames.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        self.index = open(self.folder / FRAMES_INDEX, "a", encoding="utf-8")  # noqa: SIM115
         self.queue: queue.Queue[tuple[StepInfo, GrabbedFrame] | None] = queue.Queue(_QUEUE)
         self.failed = False
         self.error: OSError | None = None  # the write that failed, raised to the engine once

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import settings
 from support import run_cli
 
-from microalign.engine.viewer import rerun_executable
+from microalign.plugins.recorder.viewer import rerun_executable
 
 # Property tests draw the same examples on every run, so that CI cannot pass or fail by luck;
 # HYPOTHESIS_PROFILE=explore draws new ones (and keeps what fails in .hypothesis/) to hunt bugs.
@@ -28,7 +28,7 @@ def cli():
 
 @pytest.fixture(scope="session")
 def plugins():
-    from microalign.engine.plugins import load_plugins
+    from microalign.engine._core.manager import load_plugins
 
     return load_plugins(["toy_plugin"])
 

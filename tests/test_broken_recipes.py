@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from support import ROOT, Cli, run_cli
 
-from microalign.engine.source import MAX_BYTES, MAX_EXPANDED_BYTES
+from microalign.engine._recipe.source import MAX_BYTES, MAX_EXPANDED_BYTES
 
 BROKEN = ROOT / "tests" / "fixtures" / "broken"
 FILES = sorted(BROKEN.glob("*.yaml"))

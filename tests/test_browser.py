@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import pytest
 import websocket
-from support import ROOT, Cli, cli_env, run_cli
+from support import ROOT, Cli, cli_env, eventually, run_cli
 
 CHROMIUM = shutil.which("chromium")
 pytestmark = [
@@ -230,15 +230,18 @@ def browser(tmp_path: Path) -> Iterator[DevTools]:
     )
     ws = None
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            assert proc.poll() is None, f"chromium exited with {proc.returncode}; see {log.name}"
+
+        def page_targets() -> list[dict[str, Any]]:
             with contextlib.suppress(OSError, ValueError, http.client.HTTPException):
-                pages = [t for t in get_json(port, "/json") if t.get("type") == "page"]
-                if pages:
-                    break
-            assert time.monotonic() < deadline, f"no DevTools page target in 30 s; see {log.name}"
-            time.sleep(0.1)
+                return [t for t in get_json(port, "/json") if t.get("type") == "page"]
+            return []
+
+        pages = eventually(
+            page_targets,
+            timeout_s=30,
+            what=f"a DevTools page target of chromium (see {log.name})",
+            alive=proc,
+        )
         ws = websocket.create_connection(pages[0]["webSocketDebuggerUrl"], timeout=60)
         page = DevTools(ws)
         page.call("Page.enable")
@@ -301,7 +304,7 @@ def served(tmp_path_factory: pytest.TempPathFactory, rerun_home: Path) -> Iterat
     with (
         err_path.open("w") as err,
         subprocess.Popen(
-            [sys.executable, "-m", "microalign.engine.cli", "replay", run["run_dir"], "--web"],
+            [sys.executable, "-m", "microalign.engine", "replay", run["run_dir"], "--web"],
             cwd=ROOT,
             env=cli_env(HOME=str(rerun_home)),  # analytics disabled there: no first-run notice
             stdin=subprocess.DEVNULL,

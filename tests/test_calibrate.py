@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from support import ROOT
 
-from microalign.engine.load import load_recipe
-from microalign.engine.observe import Observers
-from microalign.engine.run import RecordingOptions
-from microalign.engine.runner import Runner
+from microalign.engine._core.events import RecordingOptions
+from microalign.engine._core.observers import Observers
+from microalign.engine._recipe.load import load_recipe
+from microalign.engine._run.runner import Runner
 from microalign.plugins.calibration import load_calibration
 
 sys.path.insert(0, str(ROOT / "benchmarks"))

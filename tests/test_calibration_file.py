@@ -16,7 +16,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from microalign.engine.diagnostics import RecipeError
+from microalign.engine._core.errors import RecipeError
 from microalign.plugins.calibration import (
     ORTHONORMAL_TOLERANCE,
     Calibration,

@@ -32,7 +32,7 @@ def recipe(tmp_path):
 
 def modules_after(args: list[str]) -> set[str]:
     code = (
-        "import sys, json\nfrom microalign.engine.cli import main\n"
+        "import sys, json\nfrom microalign.engine._cli.main import main\n"
         f"try:\n    main({args!r})\nexcept SystemExit:\n    pass\n"
         "print(json.dumps(sorted(sys.modules)), file=sys.stderr)"
     )
@@ -199,7 +199,7 @@ def test_a_literal_dollar_brace_in_a_step_without_references(tmp_path) -> None:
 def test_a_reader_that_leaves_early_is_not_an_error() -> None:
     """``microalign schema | head -1``: the broken pipe ends the command quietly."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "microalign.engine.cli", "schema"],
+        [sys.executable, "-m", "microalign.engine", "schema"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         cwd=ROOT,

@@ -16,8 +16,8 @@ from typing import get_args
 import pytest
 from support import ROOT, cli_env, run_cli
 
-from microalign.engine.plugins import load_plugins
-from microalign.engine.reference import describe_plugins, format_plugins, markdown_reference
+from microalign.engine._core.manager import load_plugins
+from microalign.engine._recipe.reference import describe_plugins, format_plugins, markdown_reference
 
 MOVE = (
     "Move a manipulator to a position, by a displacement, or along a direction; the target is "
@@ -53,7 +53,7 @@ def test_replay_web_serves_the_run_a_prefix_of_its_id_names(logs: Path, rerun_ho
     prefix = run_id(recorded)[:4]
     assert run_cli("show", prefix, "--logs", str(logs)).returncode == 0  # show takes it: so must replay
     with subprocess.Popen(
-        [sys.executable, "-m", "microalign.engine.cli", "replay", prefix, "--web", "--logs", str(logs)],
+        [sys.executable, "-m", "microalign.engine", "replay", prefix, "--web", "--logs", str(logs)],
         cwd=ROOT,
         env=cli_env(HOME=str(rerun_home)),
         stdin=subprocess.DEVNULL,

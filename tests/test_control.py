@@ -23,14 +23,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from support import ROOT, cli_env, run_cli
+from support import ROOT, cli_env, eventually, run_cli
 
-from microalign.engine.ctl import SOCKET_NAME, request
+from microalign.engine._core.ctl import SOCKET_NAME, request
 
 ALIGN = ROOT / "recipes" / "align_tube_to_hole.yaml"
 SLOW = ("--set", "devices.cam_R.with.frame_time_s=0.1")
 CYCLES: dict[str, int] = {}
 """Pause/resume/abort cycles exercised, by kind (printed at the end of the module)."""
+HOLD_S = 0.3
+"""How long (by the run's clock) a paused run is watched for anything recorded."""
 
 
 def _count(kind: str) -> None:
@@ -38,7 +40,7 @@ def _count(kind: str) -> None:
 
 
 def start(logs: Path, **popen: Any) -> subprocess.Popen[bytes]:
-    args = [sys.executable, "-m", "microalign.engine.cli", "run", str(ALIGN), "--dry-run"]
+    args = [sys.executable, "-m", "microalign.engine", "run", str(ALIGN), "--dry-run"]
     args += [*SLOW, "--no-rrd", "--no-frames", "--logs", str(logs)]
     popen.setdefault("stdin", subprocess.DEVNULL)
     popen.setdefault("stdout", subprocess.DEVNULL)
@@ -52,26 +54,20 @@ def events(run_dir: Path) -> list[dict[str, Any]]:
 
 
 def run_dir_of(logs: Path, proc: subprocess.Popen[bytes], timeout: float = 60) -> Path:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        found = list(logs.glob("*/events.jsonl"))
-        if found:
-            return found[0].parent
-        assert proc.poll() is None, "the run ended before its record appeared"
-        time.sleep(0.02)
-    raise AssertionError("no run record appeared")
+    def found() -> Path | None:
+        return next((p.parent for p in logs.glob("*/events.jsonl")), None)
+
+    return eventually(found, timeout_s=timeout, what=f"the run's record to appear under {logs}", alive=proc)
 
 
 def wait_for(run_dir: Path, proc: subprocess.Popen[bytes], test: Any, timeout: float = 120) -> dict[str, Any]:
     """The first event for which ``test(event)`` holds (waiting for it)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for e in events(run_dir):
-            if test(e):
-                return e
-        assert proc.poll() is None, f"the run ended first (exit {proc.returncode})"
-        time.sleep(0.02)
-    raise AssertionError("timed out waiting for an event")
+    return eventually(
+        lambda: next((e for e in events(run_dir) if test(e)), None),
+        timeout_s=timeout,
+        what=f"an awaited event in {run_dir / 'events.jsonl'}",
+        alive=proc,
+    )
 
 
 def started(step: str) -> Any:
@@ -112,14 +108,20 @@ def test_pause_mid_focus_holds_and_resumes_to_the_same_outputs(tmp_path, referen
     assert paused["at"] == "in step 'equator_R'" and paused["by"] == "ctl"
     mode = stat.S_IMODE((run_dir / SOCKET_NAME).stat().st_mode)
     assert mode == 0o600
-    # paused: nothing is commanded; the devices hold where the pause found them
+    # paused: nothing is commanded; the devices hold where the pause found them, however long
+    # the pause lasts by the run's own clock (asked of the run, not waited out here)
     n = len(events(run_dir))
-    time.sleep(0.6)
+    held_from = request(run_dir, "status")["paused_for_s"]
+    eventually(
+        lambda: request(run_dir, "status")["paused_for_s"] >= held_from + HOLD_S,
+        what=f"the pause to hold {HOLD_S} s more (ctl status's paused_for_s from {held_from})",
+        alive=proc,
+    )
     assert len(events(run_dir)) == n
     out = run_cli("ctl", str(run_dir), "status", "--json")
     status = json.loads(out.stdout)
     assert status["state"] == "paused" and status["paused_at"] == "in step 'equator_R'"
-    assert status["step"] == "equator_R" and status["paused_for_s"] >= 0.6
+    assert status["step"] == "equator_R" and status["paused_for_s"] >= held_from + HOLD_S
     assert status["pid"] == proc.pid
     listed = run_cli("runs", "--logs", str(tmp_path), "--json")
     assert [r["status"] for r in json.loads(listed.stdout)] == ["paused"]
@@ -130,9 +132,10 @@ def test_pause_mid_focus_holds_and_resumes_to_the_same_outputs(tmp_path, referen
     _count("pause mid-focus (ctl) + resume (ctl)")
     got = summary(run_dir)
     assert_same_outputs(got, reference)
-    assert got["control"]["pauses"] == 1 and got["control"]["paused_s"] >= 0.6
+    # the pause recorded lasted at least as long as the run said it had while it held
+    assert got["control"]["pauses"] == 1 and got["control"]["paused_s"] >= status["paused_for_s"]
     resumed = next(e for e in events(run_dir) if e["event"] == "resumed")
-    assert resumed["by"] == "ctl" and resumed["paused_s"] >= 0.6
+    assert resumed["by"] == "ctl" and resumed["paused_s"] >= status["paused_for_s"]
     assert not (run_dir / SOCKET_NAME).exists()  # the socket goes with the run
     after = run_cli("ctl", str(run_dir), "status")
     assert after.returncode == 1

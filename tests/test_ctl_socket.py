@@ -1,4 +1,4 @@
-"""The control socket of a run (``engine/ctl.py``): real Unix sockets in tmp_path, no mocks.
+"""The control socket of a run (``engine/_core/ctl.py``): real Unix sockets in tmp_path, no mocks.
 
 Covers the round trip, the owner-only file, paths too long for ``sockaddr_un``, every message
 ``request()`` gives when the run cannot answer, malformed and hostile clients (the server answers
@@ -23,8 +23,8 @@ from typing import Any
 
 import pytest
 
-from microalign.engine.ctl import SOCKET_NAME, ControlServer, request
-from microalign.engine.errors import MicroalignError
+from microalign.engine._core.ctl import SOCKET_NAME, ControlServer, request
+from microalign.engine._core.errors import MicroalignError
 
 Handler = Callable[[dict[str, Any]], dict[str, Any]]
 NOBODY = 65534

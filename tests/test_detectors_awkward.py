@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from support import run_cli
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine._core.errors import MeasurementError
 from microalign.plugins.vision.hole import find_hole_rim, locate_hole
 from microalign.plugins.vision.sphere import find_sphere_edge
 from microalign.plugins.vision.tip import locate_tip

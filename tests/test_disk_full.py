@@ -20,9 +20,9 @@ from pathlib import Path
 import pytest
 from support import ROOT
 
-from microalign.engine.errors import MicroalignError, RecordUnwritable
-from microalign.engine.record import RESERVE_NAME, RunRecord
-from microalign.engine.repair import repair_run
+from microalign.engine._core.errors import MicroalignError, RecordUnwritable
+from microalign.engine._record.repair import repair_run
+from microalign.engine._record.writer import RESERVE_NAME, RunRecord
 
 MICROALIGN = Path(sys.executable).parent / "microalign"
 FULL = r"No space left on device \(the disk is full: free some space\)"

@@ -55,7 +55,7 @@ def microalign(site: Path, *args: str, cwd: Path, **env: str) -> subprocess.Comp
         if k not in ("PYTHONPATH", "MICROALIGN_PLUGINS", "MICROALIGN_DISABLE_PLUGIN_AUTOLOAD")
     }
     script = Path(sys.executable).with_name("microalign")
-    command = [str(script)] if script.exists() else [sys.executable, "-m", "microalign.engine.cli"]
+    command = [str(script)] if script.exists() else [sys.executable, "-m", "microalign.engine"]
     return subprocess.run(
         [*command, *args],
         capture_output=True,
@@ -93,6 +93,21 @@ def test_plugins_lists_both_types_from_the_entry_point(example: tuple[Path, Path
     off = microalign(site, "plugins", "--json", cwd=tmp_path, MICROALIGN_DISABLE_PLUGIN_AUTOLOAD="1")
     assert off.returncode == 0, off.stderr
     assert "example.sharpness" not in {s["name"] for s in json.loads(off.stdout)["steps"]}
+
+
+def test_its_command_is_found_through_its_entry_point(example: tuple[Path, Path], tmp_path: Path) -> None:
+    _, site = example
+    listed = microalign(site, "--help", cwd=tmp_path)
+    assert listed.returncode == 0 and "ring-light" in listed.stdout, listed.stderr
+    ran = microalign(site, "ring-light", "40", "--levels", "5", cwd=tmp_path)
+    assert (ran.returncode, ran.stdout, ran.stderr) == (0, "40 % asked, 50.000 % given (5 steps)\n", "")
+    over = microalign(site, "ring-light", "140", cwd=tmp_path)
+    assert (over.returncode, over.stderr) == (
+        1,
+        "error: device 'ring': set_intensity_pct(140.0): outside 0..100.0 percent\n",
+    )
+    off = microalign(site, "ring-light", "40", cwd=tmp_path, MICROALIGN_DISABLE_PLUGIN_AUTOLOAD="1")
+    assert off.returncode == 2 and "invalid choice: 'ring-light'" in off.stderr
 
 
 def test_the_recipe_is_sharper_with_the_equator_in_focus(example: tuple[Path, Path], tmp_path: Path) -> None:
@@ -173,7 +188,7 @@ def test_the_examples_own_tests_pass(example: tuple[Path, Path]) -> None:
         env={**os.environ, "PYTHONPATH": str(site), "PYTHONDONTWRITEBYTECODE": "1"},
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "3 passed" in proc.stdout
+    assert "4 passed" in proc.stdout
 
 
 def blocks(text: str, lang: str) -> list[str]:

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from microalign.engine.expr import ExprError, evaluate, infer, parse, parse_template
+from microalign.engine._recipe.expr import ExprError, evaluate, infer, parse, parse_template
 
 ENV = {("vars", "a"): 3, ("vars", "b"): 2.5, ("fit", "ok"): True, ("fit", "v", 2): 0.9, ("s", "name"): "L"}
 

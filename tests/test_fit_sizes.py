@@ -15,8 +15,8 @@ import math
 import numpy as np
 import pytest
 
-from microalign.engine.errors import FitError
-from microalign.engine.standalone import run_alone
+from microalign.engine._core.errors import FitError
+from microalign.engine._run.standalone import run_alone
 from microalign.plugins.steps.fit import FitParams
 from microalign.plugins.vision.fit import fit_circle, fit_ellipse
 

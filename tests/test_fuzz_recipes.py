@@ -36,9 +36,9 @@ from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 from support import ROOT, run_cli
 
-from microalign.engine.check import Compiled
-from microalign.engine.diagnostics import RecipeError
-from microalign.engine.load import load_recipe
+from microalign.engine._core.errors import RecipeError
+from microalign.engine._recipe.check import Compiled
+from microalign.engine._recipe.load import load_recipe
 
 # ---------------------------------------------------------------------- counting inputs
 COUNTS_FILE = Path(os.environ.get("MICROALIGN_FUZZ_COUNTS", "/tmp/lead/fuzz_counts.json"))

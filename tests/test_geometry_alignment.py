@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine._core.errors import MeasurementError
 from microalign.plugins.geometry.alignment import plan_alignment
 from microalign.plugins.geometry.camera import Stacking, angle_between_deg, platform_rotation
 

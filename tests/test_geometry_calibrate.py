@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from microalign.engine.errors import FitError
+from microalign.engine._core.errors import FitError
 from microalign.plugins.calibration import Calibration, CalibrationInfo, load_calibration, save_calibration
 from microalign.plugins.geometry.calibrate import CameraCalibration, solve_camera, solve_two_moves
 

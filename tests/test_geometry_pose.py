@@ -20,7 +20,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine._core.errors import MeasurementError
 from microalign.plugins.geometry.camera import (
     CameraModel,
     angle_between_deg,

@@ -19,7 +19,7 @@ from support import run_cli
 from test_frames_replay import FOCUS_ON_SET, make_set
 
 from microalign.devices.files import MAX_FRAME_PIXELS, FrameSetError, read_frame_set
-from microalign.engine import expr
+from microalign.engine._recipe import expr
 
 BIG = "1" + "0" * 200  # 201 digits: a number the recipe loader accepts
 

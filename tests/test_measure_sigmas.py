@@ -7,7 +7,7 @@ import math
 import pytest
 from support import ROOT
 
-from microalign.engine.standalone import run_alone
+from microalign.engine._run.standalone import run_alone
 
 PAPER = ROOT / "recipes" / "calibration" / "paper.yaml"
 # the paper's hole example: sphere centre to hole centre, px, in L and R

@@ -24,9 +24,9 @@ from pydantic import ValidationError
 from support import run_cli
 
 from microalign.devices.opencv_camera import OpenCVCamera, OpenCVCameraParams, resolve_source, to_gray
-from microalign.engine.clock import FakeClock
-from microalign.engine.context import DeviceContext
-from microalign.engine.errors import DeviceFault, TransportError
+from microalign.engine._core.clock import FakeClock
+from microalign.engine._core.context import DeviceContext
+from microalign.engine._core.errors import DeviceFault, TransportError
 from microalign.engine.protocols import Camera
 
 W, H, N = 64, 48, 5

@@ -29,9 +29,9 @@ from support import ROOT
 
 from microalign.devices.files import FilesCamera, FilesPlatform, FrameSet, read_frame_set
 from microalign.devices.sim.plugins import SimBench, SimCamera, SimFocusStage
-from microalign.engine.clock import FakeClock
-from microalign.engine.context import DeviceContext
-from microalign.engine.errors import DeviceFault
+from microalign.engine._core.clock import FakeClock
+from microalign.engine._core.context import DeviceContext
+from microalign.engine._core.errors import DeviceFault
 
 DOCS = ROOT / "docs" / "framesets.md"
 PAPER = ROOT / "recipes" / "calibration" / "paper.yaml"

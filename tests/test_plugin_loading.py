@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 from support import TESTS, run_cli
 
-from microalign.engine import plugins as loading
-from microalign.engine.errors import PluginError
-from microalign.engine.plugins import load_plugins
+from microalign.engine._core import manager as loading
+from microalign.engine._core.errors import PluginError
+from microalign.engine._core.manager import load_plugins
 
 IMPORT_ERROR = "libfoo.so.1: cannot open shared object file"
 BROKEN = (
@@ -237,7 +237,7 @@ def test_load_plugins_keeps_the_failed_entry_point_out_of_the_manager(monkeypatc
     monkeypatch.delenv("MICROALIGN_DISABLE_PLUGIN_AUTOLOAD", raising=False)
     monkeypatch.delenv("MICROALIGN_PLUGINS", raising=False)
     monkeypatch.setattr(loading, "_entry_points", lambda: installed)
-    with caplog.at_level("WARNING", logger="microalign.engine.plugins"):
+    with caplog.at_level("WARNING", logger="microalign.engine._core.manager"):
         plugins = load_plugins()
     assert "toy.add" in plugins.registry.steps
     assert [d.name for d in plugins.disabled] == ["gone", "typo"]

@@ -8,9 +8,9 @@ import os
 import pytest
 from support import TESTS, run_cli
 
-from microalign.engine.errors import PluginError
-from microalign.engine.plugins import BUILTIN_PLUGINS, load_plugins
-from microalign.engine.registry import Registry
+from microalign.engine._core.errors import PluginError
+from microalign.engine._core.manager import BUILTIN_PLUGINS, load_plugins
+from microalign.engine._core.registry import Registry
 
 
 @pytest.fixture
@@ -107,8 +107,8 @@ def test_a_plugin_named_with_p_that_its_entry_point_loaded_already_is_not_loaded
     ``-p`` as well (a developer's habit) must not fail with "already registered"."""
     from importlib.metadata import EntryPoint
 
-    from microalign.engine import plugins as loading
-    from microalign.engine.plugins import load_plugins
+    from microalign.engine._core import manager as loading
+    from microalign.engine._core.manager import load_plugins
 
     # what an installed package's entry point is
     installed = [EntryPoint(name="toy-entry-point", value="toy_plugin", group="microalign")]

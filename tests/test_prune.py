@@ -19,10 +19,10 @@ from datetime import datetime
 from pathlib import Path
 
 import pytest
-from support import ROOT, cli_env, run_cli
+from support import ROOT, cli_env, eventually, run_cli
 
-from microalign.engine.ctl import ControlServer, _at
-from microalign.engine.prune import RECENT_S
+from microalign.engine._core.ctl import ControlServer, _at
+from microalign.engine._record.prune import RECENT_S
 
 TOY = """
     name: toy_prune
@@ -253,13 +253,6 @@ def test_what_is_no_run_record_is_left_alone(logs: Path) -> None:
 
 
 # ------------------------------------------------------------------ what is never deleted
-def wait_for(path: Path, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not path.exists():
-        assert time.monotonic() < deadline, f"{path} did not appear"
-        time.sleep(0.05)
-
-
 @pytest.fixture
 def running(logs: Path) -> Iterator[Path]:
     """A real run, live: sleeping in its one step, its control socket up."""
@@ -267,7 +260,16 @@ def running(logs: Path) -> Iterator[Path]:
     recipe.write_text(textwrap.dedent(SLEEPY))
     before = set(logs.iterdir())
     proc = subprocess.Popen(
-        [sys.executable, "-m", "microalign.engine.cli", "run", str(recipe), "--no-rrd", "--logs", str(logs)],
+        [
+            sys.executable,
+            "-m",
+            "microalign.engine",
+            "run",
+            str(recipe),
+            "--no-rrd",
+            "--logs",
+            str(logs),
+        ],
         cwd=ROOT,
         env=cli_env(),
         stdout=subprocess.DEVNULL,
@@ -275,12 +277,14 @@ def running(logs: Path) -> Iterator[Path]:
         text=True,
     )
     try:
-        deadline = time.monotonic() + 60
-        while not (new := set(logs.iterdir()) - before):
-            assert proc.poll() is None and time.monotonic() < deadline, "the run did not start"
-            time.sleep(0.05)
-        [run_dir] = new
-        wait_for(run_dir / "control.sock")
+        [run_dir] = eventually(
+            lambda: set(logs.iterdir()) - before,
+            what=f"the run to start (its folder under {logs})",
+            alive=proc,
+        )
+        eventually(
+            (run_dir / "control.sock").exists, what=f"{run_dir / 'control.sock'} to appear", alive=proc
+        )
         age(run_dir, datetime(2026, 6, 1).timestamp())  # old, if files' times told: they do not
         yield run_dir
     finally:
@@ -370,7 +374,7 @@ def test_a_symbolic_link_is_refused_and_not_followed(
 def test_a_record_that_cannot_be_deleted_is_reported_and_the_rest_go(
     logs: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from microalign.engine.cli import main
+    from microalign.engine._cli.main import main
 
     stuck = logs / name(logs, "C")
     real_unlink = os.unlink

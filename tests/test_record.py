@@ -7,11 +7,10 @@ import json
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
-from support import assert_verifies, cli_env, ctrl_c_twice, run_cli
+from support import assert_verifies, cli_env, ctrl_c_twice, eventually, run_cli
 
 RECIPE = """
     name: recorded
@@ -60,7 +59,7 @@ def test_sigint_leaves_a_complete_record(tmp_path, rerun_env) -> None:
         [
             sys.executable,
             "-m",
-            "microalign.engine.cli",
+            "microalign.engine",
             "run",
             str(recipe(tmp_path, "sleep")),
             "--dry-run",
@@ -73,11 +72,14 @@ def test_sigint_leaves_a_complete_record(tmp_path, rerun_env) -> None:
         text=True,
         env=cli_env(HOME=rerun_env["HOME"]),
     )
-    deadline = time.monotonic() + 60
-    while not any('"step":"end"' in p.read_text() for p in logs.glob("*/events.jsonl")):
-        assert time.monotonic() < deadline and proc.poll() is None
-        time.sleep(0.05)
-    ctrl_c_twice(proc)
+    in_end = eventually(
+        lambda: next(
+            (p.parent for p in logs.glob("*/events.jsonl") if '"step":"end"' in p.read_text()), None
+        ),
+        what="the run to reach its step 'end' (in its events.jsonl)",
+        alive=proc,
+    )
+    ctrl_c_twice(proc, in_end)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
     run_dir = Path(json.loads(out)["run_dir"])

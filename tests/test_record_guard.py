@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 from support import run_cli
 
-from microalign.engine.errors import MicroalignError
-from microalign.engine.record import RecordBusy, RunRecord, new_run_dir, record_busy
-from microalign.engine.repair import repair_run
-from microalign.engine.resume import resumable
+from microalign.engine._core.errors import MicroalignError
+from microalign.engine._record.repair import repair_run
+from microalign.engine._record.writer import RecordBusy, RunRecord, new_run_dir, record_busy
+from microalign.engine._run.resume import resumable
 
 
 @pytest.mark.parametrize(("shared", "mode"), [(False, 0o700), (True, 0o755)])

@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 import psutil
 import pytest
-from support import assert_verifies, rrd_cli
+from support import assert_verifies, eventually, rrd_cli
 
 from microalign.engine import values as v
-from microalign.engine.run import RecordingOptions, RunInfo, StepInfo, StepResult
-from microalign.engine.viewer import rerun_executable
-from microalign.plugins import recorder
+from microalign.engine._core.events import RecordingOptions, RunInfo, StepInfo, StepResult
+from microalign.plugins.recorder import observer as recorder
+from microalign.plugins.recorder.viewer import rerun_executable
 
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
@@ -234,8 +234,8 @@ import os, signal, sys, time
 from pathlib import Path
 import numpy as np
 from microalign.engine import values as v
-from microalign.engine.run import RunInfo, StepInfo, StepResult
-from microalign.plugins import recorder
+from microalign.engine._core.events import RunInfo, StepInfo, StepResult
+from microalign.plugins.recorder import observer as recorder
 run = RunInfo("crash", "t", Path(sys.argv[1]), False, time.time(), cameras=("L",))
 recorder.microalign_run_started(run)
 step = StepInfo("grab", "grab", 0)
@@ -280,9 +280,14 @@ def test_runs_leave_no_threads_behind(tmp_path: Path) -> None:
         drive(fake_run(tmp_path, run_id))
     # a recording's native sink thread ends a moment after its file is closed (seen: up to ~0.5 s
     # on a loaded machine): a thread that goes is not a leak, one still there after 10 s is
-    deadline = time.monotonic() + 10
-    while process.num_threads() > before[1] and time.monotonic() < deadline:
-        time.sleep(0.05)
+    eventually(
+        lambda: process.num_threads() <= before[1],
+        timeout_s=10,
+        what=lambda: (
+            f"the process's threads to fall back to {before[1]} (still {process.num_threads()}; "
+            f"Python threads started since: {set(threading.enumerate()) - before[0]})"
+        ),
+    )
     assert (set(threading.enumerate()), process.num_threads()) == before
     assert not recorder._RUNS
 
@@ -315,17 +320,23 @@ def grpc_server(rerun_env: dict[str, str]) -> Iterator[tuple[subprocess.Popen[by
     server = subprocess.Popen(
         cmd, env=rerun_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
     )
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
+
+    def listening() -> bool:
         try:
             socket.create_connection(("127.0.0.1", port), 0.2).close()
-            break
         except OSError:
-            time.sleep(0.05)
-    yield server, port
-    with contextlib.suppress(ProcessLookupError):  # the test may have killed it already
-        os.killpg(server.pid, 9)
-    server.wait()
+            return False
+        return True
+
+    try:
+        eventually(
+            listening, timeout_s=20, what=f"the Rerun gRPC server to listen on port {port}", alive=server
+        )
+        yield server, port
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # the test may have killed it already
+            os.killpg(server.pid, 9)
+        server.wait()
 
 
 def test_streams_to_a_viewer_and_survives_it_going_away(
@@ -334,18 +345,32 @@ def test_streams_to_a_viewer_and_survives_it_going_away(
     server, port = grpc_server
     run = fake_run(tmp_path, connect_url=f"rerun+http://127.0.0.1:{port}/proxy")
     recorder.microalign_run_started(run)
-    for seq in range(4):
-        if seq == 2:
-            os.killpg(server.pid, 9)
-            server.wait()
-        step = StepInfo(f"s{seq}", "grab", seq)
+    steps = 0
+
+    def one_step() -> None:
+        nonlocal steps
+        step = StepInfo(f"s{steps}", "grab", steps)
         recorder.microalign_step_started(run, step)
-        recorder.microalign_value_logged(run, step, v.Image("L", frame(seed=seq)))
-        recorder.microalign_step_finished(run, step, StepResult("ok", 0.01))
+        recorder.microalign_value_logged(run, step, v.Image("L", frame(seed=steps)))
+        recorder.microalign_step_finished(run, step, StepResult("ok", 0.01))  # flushes
+        steps += 1
+
+    one_step()
+    one_step()
+    os.killpg(server.pid, 9)
+    server.wait()
+    # Rerun's client sees the connection gone on its own thread, a moment later (a flush at once
+    # may still succeed): the run goes on step by step until a flush has failed
+    eventually(
+        lambda: one_step() or recorder._RUNS[run.run_id].flush_failures,
+        timeout_s=30,
+        what="a flush to fail once the viewer is gone",
+    )
+    one_step()  # and one more after it
     recorder.microalign_run_finished(run, {"status": "succeeded"})
     rrd = run.run_dir / "run.rrd"
     assert_verifies(rerun_env, rrd)
-    assert [s for s, _ in cells(rrd, "/cams/L/image", "Image:buffer")] == [0, 1, 2, 3]
+    assert [s for s, _ in cells(rrd, "/cams/L/image", "Image:buffer")] == list(range(steps))
     warnings = [t for level, t in log_lines(rrd) if level == "WARN"]
     assert len(warnings) == 1
     assert "live stream failed, the file goes on" in warnings[0]
@@ -355,8 +380,8 @@ def test_disabled_recording_and_import_cost_nothing(tmp_path: Path) -> None:
     code = f"""
 import sys, time
 from pathlib import Path
-from microalign.engine.run import RecordingOptions, RunInfo, StepInfo, StepResult
-from microalign.plugins import recorder
+from microalign.engine._core.events import RecordingOptions, RunInfo, StepInfo, StepResult
+from microalign.plugins.recorder import observer as recorder
 heavy = [m for m in ("rerun", "numpy") if m in sys.modules]
 run = RunInfo("off", "t", Path({str(tmp_path)!r}), False, 0.0, RecordingOptions(enabled=False))
 recorder.microalign_run_started(run)

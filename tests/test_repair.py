@@ -11,11 +11,10 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from support import ROOT, assert_verifies, cli_env, run_cli
+from support import ROOT, assert_verifies, cli_env, eventually, run_cli
 
 ALIGN = ROOT / "recipes" / "align_tube_to_hole.yaml"
 
@@ -23,27 +22,40 @@ ALIGN = ROOT / "recipes" / "align_tube_to_hole.yaml"
 def kill_mid_run(logs: Path, after_steps: int) -> Path:
     """Start a dry run of the alignment, SIGKILL it once ``after_steps`` steps have finished."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "microalign.engine.cli", "run", str(ALIGN), "--dry-run", "--logs", str(logs)],
+        [
+            sys.executable,
+            "-m",
+            "microalign.engine",
+            "run",
+            str(ALIGN),
+            "--dry-run",
+            "--logs",
+            str(logs),
+        ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env=cli_env(),
         cwd=ROOT,
     )
-    deadline = time.monotonic() + 120
+
+    def far_enough() -> Path | None:
+        runs = list(logs.glob("*/events.jsonl"))
+        if runs and runs[0].read_text().count('"event":"step_finished"') >= after_steps:
+            return runs[0].parent
+        return None
+
     try:
-        while time.monotonic() < deadline:
-            runs = list(logs.glob("*/events.jsonl"))
-            if runs and runs[0].read_text().count('"event":"step_finished"') >= after_steps:
-                break
-            assert proc.poll() is None, "the run ended before it could be killed"
-            time.sleep(0.02)
-        else:
-            raise AssertionError("the run did not get far enough")
+        run_dir = eventually(
+            far_enough,
+            timeout_s=120,
+            what=f"the run to finish {after_steps} steps (to be killed then)",
+            alive=proc,
+        )
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
-    return runs[0].parent
+    return run_dir
 
 
 def events(run_dir: Path) -> list[dict]:

@@ -12,12 +12,11 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import yaml
-from support import ROOT, assert_verifies, cli_env, ctrl_c_twice, run_cli
+from support import ROOT, assert_verifies, cli_env, ctrl_c_twice, eventually, run_cli
 
 ALIGN = ROOT / "recipes" / "align_tube_to_hole.yaml"
 
@@ -27,7 +26,7 @@ def start(logs: Path, *args: str) -> subprocess.Popen[bytes]:
         [
             sys.executable,
             "-m",
-            "microalign.engine.cli",
+            "microalign.engine",
             "run",
             str(ALIGN),
             "--dry-run",
@@ -43,18 +42,20 @@ def start(logs: Path, *args: str) -> subprocess.Popen[bytes]:
 
 
 def stop_after(proc: subprocess.Popen[bytes], logs: Path, steps: int, sig: signal.Signals) -> Path:
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
+
+    def far_enough() -> Path | None:
         found = list(logs.glob("*/events.jsonl"))
         if found and found[0].read_text().count('"event":"step_finished"') >= steps:
-            break
-        time.sleep(0.02)
+            return found[0].parent
+        return None
+
+    run_dir = eventually(far_enough, timeout_s=120, what=f"the run to finish {steps} steps", alive=proc)
     if sig == signal.SIGINT:
-        ctrl_c_twice(proc)
+        ctrl_c_twice(proc, run_dir)
     else:
         proc.send_signal(sig)
     proc.wait(timeout=60)
-    return found[0].parent
+    return run_dir
 
 
 def events(run_dir: Path) -> list[dict]:

@@ -9,20 +9,21 @@ import json
 import os
 import pty
 import textwrap
+import threading
 from pathlib import Path
 from typing import Any
 
 import pytest
 from support import run_cli
 
-from microalign.engine.control import RunControl, Terminal
-from microalign.engine.diagnostics import RecipeError
-from microalign.engine.errors import MicroalignError
-from microalign.engine.load import load_recipe
-from microalign.engine.observe import Observers
-from microalign.engine.preflight import preflight
-from microalign.engine.run import RecordingOptions
-from microalign.engine.runner import Runner
+from microalign.engine import FakeClock, hookimpl
+from microalign.engine._core.errors import MicroalignError, RecipeError
+from microalign.engine._core.events import RecordingOptions
+from microalign.engine._core.observers import Observers
+from microalign.engine._recipe.load import load_recipe
+from microalign.engine._run.control import RunControl, Terminal
+from microalign.engine._run.preflight import preflight
+from microalign.engine._run.runner import Runner
 
 HEAD = """
 name: policy
@@ -60,8 +61,17 @@ def recipe(tmp_path: Path, steps: str, *, watch: str = "", **faults: str) -> Pat
 
 
 def run(
-    path: Path, plugins: Any, *, dry_run: bool = True, control: RunControl | None = None, **kw: Any
+    path: Path,
+    plugins: Any,
+    *,
+    dry_run: bool = True,
+    control: RunControl | None = None,
+    clock: FakeClock | None = None,
+    **kw: Any,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Run the recipe at ``path`` in this process, on a fresh FakeClock unless ``clock`` is given
+    (the devices' faults, retry delays and watch polling then cost no wall time); its summary
+    and its events."""
     compiled = load_recipe(path, plugins.registry, [])
     result = Runner(
         compiled,
@@ -71,6 +81,7 @@ def run(
         recording=RecordingOptions(enabled=False, frames=False),
         recipe_dir=path.parent,
         control=control,
+        clock=clock if clock is not None else FakeClock(),
         **kw,
     ).run()
     lines = (result.run_dir / "events.jsonl").read_text().splitlines()
@@ -206,7 +217,8 @@ def test_a_stalled_platform_suspends_the_run_and_the_turn_is_made_exactly(tmp_pa
         watch=WATCH_PLATFORM.replace("TIMEOUT", "10"),
         platform_fault="{after: 0, lasts_s: 0.3}",
     )
-    summary, events = run(path, plugins)
+    clock = FakeClock()
+    summary, events = run(path, plugins, clock=clock)
     assert summary["status"] == "succeeded", summary["error"]
     (suspended,) = of(events, "suspended")
     assert suspended["watch"] == "platform.flags" and suspended["step"] == "turn"
@@ -214,8 +226,10 @@ def test_a_stalled_platform_suspends_the_run_and_the_turn_is_made_exactly(tmp_pa
     assert "stalled: warning flag FS" in suspended["error"]
     assert set(suspended["stopped"]) == {"focus_L", "platform", "manip"}
     (cleared,) = of(events, "suspension_cleared")
-    assert 0.25 <= cleared["suspended_s"] < 5
-    assert summary["control"]["suspensions"] == 1
+    # the stall lasts 0.3 s of the run's clock from the turn it refuses, and the suspension is
+    # the only time that passes on it: measured there, exactly (6 polls of 0.05 s)
+    assert cleared["suspended_s"] == clock.monotonic() == pytest.approx(0.3)
+    assert summary["control"]["suspensions"] == 1 and summary["control"]["suspended_s"] == 0.3
     # a turn is exact: the suspended run ends where the undisturbed one does
     assert summary["outputs"] == clean["outputs"] and summary["steps"] == clean["steps"]
     assert summary["truth"]["hole_vector_final"] == clean["truth"]["hole_vector_final"]
@@ -380,10 +394,36 @@ def test_confirm_at_a_terminal_shows_the_moves_to_come(tmp_path, plugins, answer
 
 
 # ---------------------------------------------------------------------- pause and timeout_s
-def test_time_paused_inside_a_step_does_not_count_against_its_timeout(tmp_path, plugins) -> None:
-    import threading
-    import time
+class PauseAt:
+    """An observer asking for a pause when step ``step`` logs its ``n``-th value: a pause at a
+    known point of the run, on any machine, with no wall-clock timing."""
 
+    def __init__(self, control: RunControl, step: str, n: int) -> None:
+        self.control, self.step, self.n, self.seen = control, step, n, 0
+
+    @hookimpl
+    def microalign_value_logged(self, run: Any, step: Any, value: Any) -> None:
+        if step.id == self.step:
+            self.seen += 1
+            if self.seen == self.n:
+                self.control.request_pause("test")
+
+
+def paused_for(clock: FakeClock, control: RunControl, seconds: float) -> threading.Thread:
+    """An operator who, once the run holds, lets ``seconds`` pass on the run's clock and resumes."""
+
+    def operator() -> None:
+        assert control.wait_for("paused") == "paused"
+        clock.advance(seconds)
+        control.resume("test")
+
+    thread = threading.Thread(target=operator, name="operator")
+    thread.start()
+    return thread
+
+
+@pytest.mark.parametrize("pause_s", [0.0, 10.0])
+def test_time_paused_inside_a_step_does_not_count_against_its_timeout(tmp_path, plugins, pause_s) -> None:
     steps = """
   - id: equator_L
     use: focus
@@ -391,26 +431,49 @@ def test_time_paused_inside_a_step_does_not_count_against_its_timeout(tmp_path, 
     with: {camera: cam_L, stage: focus_L, range_um: 30, max_frames: 8}
 """
     path = recipe(tmp_path, steps)
-    slow = "cam_L: {use: sim.camera, with: {camera: L, frame_time_s: 0.1}}"
+    slow = "cam_L: {use: sim.camera, with: {camera: L, frame_time_s: 0.1}}"  # 8 frames: 0.8 s of 1.5
     path.write_text(
         path.read_text().replace("cam_L: {use: sim.camera, with: {camera: L, fault: null}}", slow)
     )
-    control = RunControl(poll_s=0.02)
-
-    def operator() -> None:  # pause in the middle of the search, for longer than its timeout
-        time.sleep(0.4)
-        control.request_pause("test")
-        time.sleep(2.0)
-        control.resume("test")
-
-    thread = threading.Thread(target=operator)
-    thread.start()
-    summary, events = run(path, plugins, control=control)
-    thread.join()
+    clock, control = FakeClock(), RunControl(poll_s=0.02)
+    pauser = PauseAt(control, "equator_L", 3)
+    plugins.pm.register(pauser, name="pause-at")
+    try:
+        operator = paused_for(clock, control, pause_s)
+        summary, events = run(path, plugins, control=control, clock=clock)
+        operator.join()
+    finally:
+        plugins.pm.unregister(name="pause-at")
     assert summary["status"] == "succeeded", summary["error"]
     (paused,) = of(events, "paused")
     assert paused["at"] == "in step 'equator_L'"
-    assert summary["control"]["paused_s"] >= 1.5
+    (resumed,) = of(events, "resumed")
+    assert resumed["paused_s"] == pause_s  # measured on the run's clock, exactly
+    assert summary["control"]["paused_s"] == pause_s
+
+
+def test_a_step_past_its_timeout_on_the_runs_clock_times_out(tmp_path, plugins) -> None:
+    """The same step with frames of 0.5 s (8 frames: 4 s) against its timeout_s of 1.5, on a
+    FakeClock: the deadline is the run clock's (no signal timer runs on a fake clock), seen at
+    the first frame past it, and the step says so."""
+    steps = """
+  - id: equator_L
+    use: focus
+    timeout_s: 1.5
+    with: {camera: cam_L, stage: focus_L, range_um: 30, max_frames: 8}
+"""
+    path = recipe(tmp_path, steps)
+    slow = "cam_L: {use: sim.camera, with: {camera: L, frame_time_s: 0.5}}"
+    path.write_text(
+        path.read_text().replace("cam_L: {use: sim.camera, with: {camera: L, fault: null}}", slow)
+    )
+    clock = FakeClock()
+    summary, events = run(path, plugins, clock=clock)
+    assert summary["status"] == "failed"
+    (finished,) = of(events, "step_finished")
+    assert finished["status"] == "timeout", finished
+    assert "1.5" in finished["error"] and "equator_L" in finished["error"], finished["error"]
+    assert 1.5 < clock.monotonic() < 4.0  # stopped past the deadline, long before the search's end
 
 
 def test_the_preflights_record_stays_in_the_logs_folder_and_a_killed_ones_is_removed(

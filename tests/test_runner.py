@@ -6,17 +6,17 @@ import json
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
-from support import cli_env, ctrl_c_twice
+from support import cli_env, ctrl_c_twice, eventually
 from toy_plugin import journal_lines
 
-from microalign.engine.load import load_recipe
-from microalign.engine.observe import Observers
-from microalign.engine.run import RecordingOptions
-from microalign.engine.runner import Runner
+from microalign.engine import FakeClock
+from microalign.engine._core.events import RecordingOptions
+from microalign.engine._core.observers import Observers
+from microalign.engine._recipe.load import load_recipe
+from microalign.engine._run.runner import Runner
 
 
 def write(tmp_path: Path, text: str, name: str = "r.yaml") -> Path:
@@ -25,7 +25,8 @@ def write(tmp_path: Path, text: str, name: str = "r.yaml") -> Path:
     return path
 
 
-def run(tmp_path: Path, plugins, text: str, *sets: str, dry_run: bool = True):
+def run(tmp_path: Path, plugins, text: str, *sets: str, dry_run: bool = True, clock: FakeClock | None = None):
+    """Run ``text`` in-process on a FakeClock (a step's wait and its timeout cost no time)."""
     path = write(tmp_path, text)
     compiled = load_recipe(path, plugins.registry, sets)
     runner = Runner(
@@ -33,6 +34,7 @@ def run(tmp_path: Path, plugins, text: str, *sets: str, dry_run: bool = True):
         Observers(plugins.pm),
         dry_run=dry_run,
         logs_dir=tmp_path / "logs",
+        clock=clock or FakeClock(),
         recording=RecordingOptions(enabled=False),
         recipe_dir=tmp_path,
     )
@@ -165,9 +167,9 @@ def test_timeout(tmp_path, plugins) -> None:
             with: {how: sleep, seconds: 5}
             timeout_s: 0.2
     """
-    t0 = time.monotonic()
-    result = run(tmp_path, plugins, text)
-    assert time.monotonic() - t0 < 3
+    clock = FakeClock()
+    result = run(tmp_path, plugins, text, clock=clock)
+    assert 0.2 < clock.monotonic() < 0.2 + 0.02  # stopped at the first safe point past the deadline
     assert result.status == "failed"
     assert result.summary["error"]["message"] == "step 'nap' ran over its timeout_s=0.2"
     assert [e["status"] for e in events(result.run_dir) if e["event"] == "step_finished"] == ["timeout"]
@@ -225,7 +227,7 @@ def test_sigint_aborts_with_devices_stopped_and_record_closed(tmp_path) -> None:
         [
             sys.executable,
             "-m",
-            "microalign.engine.cli",
+            "microalign.engine",
             "run",
             str(path),
             "--dry-run",
@@ -239,12 +241,21 @@ def test_sigint_aborts_with_devices_stopped_and_record_closed(tmp_path) -> None:
         text=True,
         env=cli_env(),
     )
-    deadline = time.monotonic() + 30
-    while "stage move 2.0" not in journal_lines(journal):
-        assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-        time.sleep(0.05)
-    time.sleep(0.3)
-    ctrl_c_twice(proc)
+
+    # past the move (the toy stage's move is instant: a journal line) and into the long step
+    # after it: its step_started event is the sign (the journal's "stage move 2.0" comes first)
+    def in_nap() -> Path | None:
+        for record in (tmp_path / "logs").glob("*/events.jsonl"):
+            lines = record.read_text().splitlines()
+            if any('"event":"step_started"' in line and '"step":"nap"' in line for line in lines):
+                return record.parent
+        return None
+
+    run_dir = eventually(
+        in_nap, timeout_s=30, what="the run to start its step 'nap' after the move", alive=proc
+    )
+    assert "stage move 2.0" in journal_lines(journal)
+    ctrl_c_twice(proc, run_dir)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
     assert "Traceback" not in out + err
@@ -287,11 +298,11 @@ def test_observer_failure_is_contained(tmp_path, plugins) -> None:
 
 def test_steps_cannot_reach_the_ground_truth(tmp_path) -> None:
     from microalign.devices.sim.plugins import SimBench
-    from microalign.engine.clock import FakeClock
-    from microalign.engine.context import DeviceContext, StepContext, StepLogger
-    from microalign.engine.errors import MicroalignError
+    from microalign.engine._core.clock import FakeClock
+    from microalign.engine._core.context import DeviceContext, StepContext, StepLogger
+    from microalign.engine._core.errors import MicroalignError
+    from microalign.engine._core.events import StepInfo
     from microalign.engine.protocols import GroundTruth
-    from microalign.engine.run import StepInfo
 
     devices: dict[str, object] = {}
     bench = SimBench(SimBench.device_type.params(), DeviceContext("bench", devices, FakeClock(), tmp_path))

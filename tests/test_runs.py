@@ -15,9 +15,9 @@ import pytest
 import yaml
 from support import run_cli
 
-from microalign.engine.console import format_value
-from microalign.engine.errors import MicroalignError
-from microalign.engine.runs import (
+from microalign.engine._cli.console import format_value
+from microalign.engine._core.errors import MicroalignError
+from microalign.engine._record.listing import (
     MAX_COLUMNS,
     RunEntry,
     find_runs,
@@ -29,7 +29,7 @@ from microalign.engine.runs import (
     runs_table,
     select_runs,
 )
-from microalign.engine.show import show_json, show_run
+from microalign.engine._record.show import show_json, show_run
 
 TOY = """
     name: toy_fails

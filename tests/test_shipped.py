@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 from support import ROOT, run_cli, uv_bin
 
-from microalign.engine import shipped
-from microalign.engine.diagnostics import RecipeError
-from microalign.engine.load import load_recipe
+from microalign.engine._core.errors import RecipeError
+from microalign.engine._recipe import shipped
+from microalign.engine._recipe.load import load_recipe
 
 SHIPPED_NAMES = sorted(p.stem for p in (ROOT / "recipes").glob("*.yaml"))
 

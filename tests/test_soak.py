@@ -65,7 +65,7 @@ def _settled(base: Sample) -> Sample:
 
 
 def test_consecutive_recorded_runs_leak_nothing(tmp_path: Path) -> None:
-    from microalign.engine.plugins import load_plugins
+    from microalign.engine._core.manager import load_plugins
 
     plugins = load_plugins()
     names_before = {t.name for t in threading.enumerate()}

@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "sim"))
 
 from simhelpers import QUIET, build_rig, ncdf
 
-from microalign.engine.errors import FitError
+from microalign.engine._core.errors import FitError
 from microalign.plugins.geometry.calibrate import _right_jacobian, _rodrigues, solve_camera
 from microalign.plugins.vision.fit import fit_circle, fit_ellipse
 from microalign.plugins.vision.lsq import levenberg_marquardt

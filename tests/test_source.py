@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from microalign.engine.diagnostics import RecipeError
-from microalign.engine.source import MAX_BYTES, Span, load_file, load_text
+from microalign.engine._core.errors import RecipeError
+from microalign.engine._recipe.source import MAX_BYTES, Span, load_file, load_text
 
 
 def problems(text: str) -> list[str]:

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from support import ROOT
 
-from microalign.engine.load import load_recipe
-from microalign.engine.observe import Observers
-from microalign.engine.run import RecordingOptions
-from microalign.engine.runner import Runner
+from microalign.engine._core.events import RecordingOptions
+from microalign.engine._core.observers import Observers
+from microalign.engine._recipe.load import load_recipe
+from microalign.engine._run.runner import Runner
 
 PAPER = ROOT / "recipes" / "calibration" / "paper.yaml"
 HOLE = (-0.0599, 0.1073, 0.9924)
@@ -342,7 +342,7 @@ def test_a_step_error_names_the_step_once(tmp_path, plugins) -> None:
 def test_a_stage_is_put_back_unless_the_run_is_stopping(raised, moved_back) -> None:
     """A focus stack returns its stage to where it was, even when the detector fails; when the
     run is aborted or timed out, nothing moves any more (the engine stops every device)."""
-    from microalign.engine import errors
+    from microalign.engine._core import errors
     from microalign.plugins.steps.common import put_back
 
     moves: list[str] = []

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine._core.errors import MeasurementError
 from microalign.plugins.vision.tube import find_tube
 
 SCALE = (0.310, 0.313)

@@ -19,9 +19,10 @@ from pathlib import Path
 
 import psutil
 import pytest
+from support import eventually
 
-from microalign.engine.errors import MicroalignError
-from microalign.engine.viewer import WebServer, open_viewer, serve_web
+from microalign.engine._core.errors import MicroalignError
+from microalign.plugins.recorder.viewer import WebServer, open_viewer, serve_web
 
 
 @pytest.fixture
@@ -38,8 +39,8 @@ import time
 from pathlib import Path
 import numpy as np
 from microalign.engine import values as v
-from microalign.engine.run import RunInfo, StepInfo, StepResult
-from microalign.plugins import recorder
+from microalign.engine._core.events import RunInfo, StepInfo, StepResult
+from microalign.plugins.recorder import observer as recorder
 run = RunInfo("web-1", "t", Path({str(run_dir)!r}), False, time.time(), cameras=("L",))
 recorder.microalign_run_started(run)
 step = StepInfo("grab", "grab", 0)
@@ -153,7 +154,7 @@ def test_missing_recording_and_missing_display_are_user_errors(
 
 
 def test_the_launcher_imports_no_rerun() -> None:
-    code = "import sys, microalign.engine.viewer; print('rerun' in sys.modules)"
+    code = "import sys, microalign.plugins.recorder.viewer; print('rerun' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == "False", out.stderr
 
@@ -167,7 +168,7 @@ def test_a_killed_caller_leaves_no_viewer_behind(rrd: Path, quiet_home: None, si
 import os, signal
 from pathlib import Path
 import psutil
-from microalign.engine.viewer import serve_web
+from microalign.plugins.recorder.viewer import serve_web
 if {sigint == "ignored"}:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 server = serve_web(Path({str(rrd)!r}))
@@ -187,7 +188,8 @@ os.kill(os.getpid(), signal.SIGKILL)  # no stop(), no atexit
         except psutil.NoSuchProcess:
             return False
 
-    deadline = time.monotonic() + 30  # a loaded machine takes its time; what matters is that they go
-    while any(map(running, pids)) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not any(map(running, pids))
+    eventually(  # a loaded machine takes its time; what matters is that they go
+        lambda: not any(map(running, pids)),
+        timeout_s=30,
+        what=lambda: f"the viewer's processes to end (still running: {[p for p in pids if running(p)]})",
+    )

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from support import TESTS
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine._core.errors import MeasurementError
 from microalign.plugins.vision.fit import fit_circle, fit_ellipse
 from microalign.plugins.vision.hole import find_hole_rim, locate_hole
 from microalign.plugins.vision.sphere import find_sphere_edge

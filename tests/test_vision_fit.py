@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from microalign.engine.errors import FitError, MeasurementError
+from microalign.engine._core.errors import FitError, MeasurementError
 from microalign.plugins.vision.fit import fit_circle, fit_ellipse, fit_line
 
 

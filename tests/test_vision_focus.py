@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine._core.errors import MeasurementError
 from microalign.plugins.vision.focus import (
     MODELS,
     FocusMeasure,

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "sim"))
 
 from simhelpers import QUIET, Rig, build_rig, project_truth
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine._core.errors import MeasurementError
 from microalign.plugins.vision.tip import TipObservation, locate_tip
 
 GRID_UM = list(itertools.product((-40.0, 0.0, 40.0), (-40.0, 0.0, 40.0), (20.0, 50.0, 80.0)))

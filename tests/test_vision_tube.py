@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "sim"))
 
 from simhelpers import QUIET, Rig, build_rig, project_truth
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine._core.errors import MeasurementError
 from microalign.plugins.vision.tube import TubeObservation, find_tube
 
 SCENES: list[dict[str, Any]] = [

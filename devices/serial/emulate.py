@@ -1,4 +1,5 @@
-"""``microalign emulate mp285 zaber``: the emulators, standalone, on one simulated bench.
+"""The emulators ``microalign emulate mp285 zaber`` starts (:mod:`.emulate_command`), standalone,
+on one simulated bench, and the options each receives.
 
 Each emulator started by one command moves the same simulated bench (built once, with the
 command's seed): the MP-285 the manipulator holding the tube, the Zaber chain the platform
@@ -8,15 +9,31 @@ command's seed): the MP-285 the manipulator holding the tube, the Zaber chain th
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
 from microalign.devices.serial.emulators.pty import Fault, PtyEmulator, parse_fault
-from microalign.engine.clock import RealClock
-from microalign.engine.context import DeviceContext, EmulatorOptions
+from microalign.engine import DeviceContext, RealClock
 from microalign.engine.hookspecs import hookimpl
 
-__all__ = ["start_mp285", "start_zaber"]
+__all__ = ["EmulatorOptions", "start_mp285", "start_zaber"]
+
+
+@dataclass(frozen=True)
+class EmulatorOptions:
+    """What ``microalign emulate`` gives each emulator it starts."""
+
+    faults: tuple[str, ...] = ()
+    """Faults to inject, each ``KIND[@COMMAND][*TIMES]``."""
+    seed: int = 1
+    """The simulated bench's seed."""
+    homed: bool = True
+    """Whether axes that need homing start homed."""
+    time_scale: float = 1.0
+    """Multiplies the time every emulated move takes (0: moves end at once)."""
+    shared: dict[str, Any] = field(default_factory=dict)
+    """Shared by the emulators of one command: they move one simulated bench."""
 
 
 def _bench(options: EmulatorOptions) -> dict[str, object]:

@@ -26,11 +26,17 @@ from typing import TYPE_CHECKING, Any
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from microalign.devices.serial.transport import ReplyTimeout, SerialLink
-from microalign.engine.context import DeviceContext, EmulationContext
-from microalign.engine.errors import DeviceError, DeviceFault, LimitError, TransportError
+from microalign.engine import (
+    DeviceContext,
+    DeviceError,
+    DeviceFault,
+    EmulationContext,
+    LimitError,
+    TransportError,
+    device,
+)
 from microalign.engine.hookspecs import hookimpl
 from microalign.engine.protocols import Manipulator
-from microalign.engine.registry import device
 
 __all__ = [
     "MP285",

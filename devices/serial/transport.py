@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import serial
 
-from microalign.engine.errors import TransportError
+from microalign.engine import TransportError
 
 __all__ = ["ReplyTimeout", "SerialLink", "release_link", "shared_link"]
 

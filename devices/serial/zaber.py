@@ -41,11 +41,9 @@ from microalign.devices.serial.zaber_axis import (
     unreferenced,
     wait_idle,
 )
-from microalign.engine.context import DeviceContext, EmulationContext
-from microalign.engine.errors import DeviceError, DeviceFault, LimitError
+from microalign.engine import DeviceContext, DeviceError, DeviceFault, EmulationContext, LimitError, device
 from microalign.engine.hookspecs import hookimpl
 from microalign.engine.protocols import FocusStage, Platform, Stacking
-from microalign.engine.registry import device
 
 if TYPE_CHECKING:
     from microalign.devices.serial.emulators.zaber import ZaberEmulator

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from microalign.devices.serial.transport import ReplyTimeout, SerialLink
-from microalign.engine.errors import DeviceError, DeviceFault, TransportError
+from microalign.engine import DeviceError, DeviceFault, TransportError
 
 __all__ = [
     "BAUDRATE",

@@ -5,7 +5,7 @@ device with ``truth()``; the engine reads it into the run record and never hands
 ``sim.camera``, ``sim.focus_stage``, ``sim.manipulator`` and ``sim.platform`` name their bench
 (default ``bench``) and satisfy the Camera, FocusStage, Manipulator and Platform Protocols; they
 expose no truth. Moving any of them changes what every camera sees. A move outside the limits
-raises :class:`~microalign.engine.errors.LimitError` before anything moves. Moves are instant
+raises :class:`~microalign.engine.LimitError` before anything moves. Moves are instant
 unless a speed is given; then they take ``distance / speed`` on the run's clock.
 
 Each device but the bench has a ``fault:`` knob (default: none) for testing recovery: counting
@@ -34,12 +34,9 @@ from microalign.devices.sim.params import (
     ManipulatorFaultParams,
     StageFaultParams,
 )
-from microalign.engine.clock import Clock
-from microalign.engine.context import DeviceContext
-from microalign.engine.errors import DeviceFault
+from microalign.engine import Clock, DeviceContext, DeviceFault, DeviceRef, device
 from microalign.engine.hookspecs import hookimpl
 from microalign.engine.protocols import Frame, Stacking
-from microalign.engine.registry import DeviceRef, device
 
 if TYPE_CHECKING:  # the world (numpy, OpenCV) loads when a bench is built, not on validation
     from microalign.devices.sim.world import World

@@ -31,7 +31,7 @@ from microalign.devices.sim.params import (
 )
 from microalign.devices.sim.render import render
 from microalign.devices.sim.scene import Hole, Optics, Scene, Sensor, Sphere, Tube, View, project
-from microalign.engine.errors import LimitError
+from microalign.engine import LimitError
 from microalign.engine.protocols import Stacking
 
 __all__ = ["World", "rotation_matrix"]

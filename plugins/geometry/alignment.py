@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 from microalign.plugins.geometry.camera import Stacking, angle_between_deg, platform_rotation
 
 __all__ = ["AlignmentPlan", "Limits", "plan_alignment"]

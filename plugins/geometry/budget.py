@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 from microalign.plugins.geometry.camera import CameraModel, angle_between_deg
 from microalign.plugins.geometry.pose import measure_pose, worst_case_error_deg
 

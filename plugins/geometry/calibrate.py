@@ -60,7 +60,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from microalign.engine.errors import FitError, MeasurementError
+from microalign.engine import FitError, MeasurementError
 from microalign.plugins.geometry.camera import CameraModel, nearest_rotation
 
 __all__ = [

@@ -13,7 +13,7 @@ the projection onto the image plane of the true 3-D displacement; conversely a 3
 ``d`` images as ``(n.d / k_x, o.d / k_y)`` px.
 
 Angles are degrees at every public boundary and radians inside. Data that cannot give a result
-(a singular matrix, a zero vector) raise :class:`~microalign.engine.errors.MeasurementError`;
+(a singular matrix, a zero vector) raise :class:`~microalign.engine.MeasurementError`;
 arguments of the wrong shape or an unknown stacking name raise :class:`ValueError`.
 """
 
@@ -26,7 +26,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 
 __all__ = [
     "DEFAULT_ORTHONORMAL_TOL",

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 from microalign.plugins.geometry.camera import CameraModel
 
 __all__ = [

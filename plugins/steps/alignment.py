@@ -15,8 +15,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field
 
-from microalign.engine import DeviceRef, StepContext, hookimpl, step
-from microalign.engine.errors import LimitError, MeasurementError
+from microalign.engine import DeviceRef, LimitError, MeasurementError, StepContext, hookimpl, step
 from microalign.engine.protocols import Platform
 from microalign.plugins.steps.common import Model, Vec3
 

@@ -24,8 +24,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import Field
 
-from microalign.engine import DeviceRef, StepContext, hookimpl, step
-from microalign.engine.errors import MeasurementError, MicroalignError
+from microalign.engine import DeviceRef, MeasurementError, MicroalignError, StepContext, hookimpl, step
 from microalign.engine.protocols import Camera, FocusStage, Manipulator
 from microalign.plugins.steps.common import Model, Region, Vec3, camera_model, put_back, scales
 

@@ -16,8 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from microalign.engine import StepContext
-from microalign.engine.errors import MeasurementError, MicroalignError, RunAborted, StepTimeout
+from microalign.engine import MeasurementError, MicroalignError, RunAborted, StepContext, StepTimeout
 
 if TYPE_CHECKING:
     import numpy as np

@@ -16,8 +16,7 @@ from typing import TYPE_CHECKING, Annotated, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from microalign.engine import DeviceRef, StepContext, hookimpl, step
-from microalign.engine.errors import FitError
+from microalign.engine import DeviceRef, FitError, StepContext, hookimpl, step
 from microalign.engine.protocols import Camera
 from microalign.plugins.steps.common import Model, Pixel, scales
 

@@ -12,8 +12,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
-from microalign.engine import DeviceRef, StepContext, hookimpl, step
-from microalign.engine.errors import MeasurementError
+from microalign.engine import DeviceRef, MeasurementError, StepContext, hookimpl, step
 from microalign.engine.protocols import Camera, FocusStage
 from microalign.plugins.steps.common import Model, Region, region_mask
 

@@ -14,8 +14,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from microalign.engine import DeviceRef, StepContext, hookimpl, step
-from microalign.engine.errors import MeasurementError
+from microalign.engine import DeviceRef, MeasurementError, StepContext, hookimpl, step
 from microalign.engine.protocols import Camera
 from microalign.plugins.steps.common import Model, Pixel, Vec3, camera_model
 

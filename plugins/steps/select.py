@@ -27,8 +27,7 @@ from typing import Annotated, Any, Literal, get_args
 import numpy as np
 from pydantic import Field, model_validator
 
-from microalign.engine import DeviceRef, StepContext, hookimpl, step
-from microalign.engine.errors import MeasurementError, MicroalignError
+from microalign.engine import DeviceRef, MeasurementError, MicroalignError, StepContext, hookimpl, step
 from microalign.engine.protocols import Camera, FocusStage
 from microalign.plugins.steps.common import Model, Pixel, Region, put_back, scales
 

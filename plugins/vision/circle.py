@@ -9,7 +9,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from microalign.engine.errors import FitError
+from microalign.engine import FitError
 from microalign.plugins.vision.lsq import (
     MAX_RADIUS,
     as_points,

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 
 __all__ = ["FocusMeasure", "FocusSample", "FocusSearch", "focus_measure", "peak_from_samples", "search_focus"]
 

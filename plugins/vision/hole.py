@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 from microalign.plugins.vision.profiles import Rays, as_float_image, sample_rays
 
 __all__ = ["HoleRim", "find_hole_rim", "hole_candidates", "locate_hole"]

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from microalign.engine.errors import FitError
+from microalign.engine import FitError
 from microalign.plugins.vision.lsq import as_points, check_inliers, consensus, distinct_samples
 
 F64 = NDArray[np.float64]

@@ -9,7 +9,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from microalign.engine.errors import FitError
+from microalign.engine import FitError
 
 F64 = NDArray[np.float64]
 

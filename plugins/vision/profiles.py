@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 
 __all__ = ["MIN_FRAME_PX", "Rays", "as_float_image", "half_level_crossing", "sample_rays"]
 

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 from microalign.plugins.vision.profiles import Rays, as_float_image, half_level_crossing, sample_rays
 
 __all__ = ["SphereEdge", "find_sphere_edge"]

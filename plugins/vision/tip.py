@@ -56,7 +56,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 from microalign.plugins.vision.tube import TubeGeometry, TubeStrip, centreline
 
 __all__ = ["TipObservation", "locate_tip"]

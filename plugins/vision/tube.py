@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine import MeasurementError
 
 __all__ = [
     "StretchOutOfView",

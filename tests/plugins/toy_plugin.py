@@ -176,10 +176,10 @@ def fail(ctx: StepContext, params: FailParams) -> FailOutputs:
         raise MeasurementError("the circle fit is degenerate: 2 points")
     if params.how == "crash":
         return FailOutputs(never=bool(1 / 0))
-    if params.how == "sleep":
-        end = time.monotonic() + params.seconds
-        while time.monotonic() < end:
-            time.sleep(0.01)
+    if params.how == "sleep":  # on the run's clock: a FakeClock'd run waits no wall time
+        end = ctx.clock.monotonic() + params.seconds
+        while ctx.clock.monotonic() < end:
+            ctx.clock.sleep(0.01)
             ctx.check_cancelled()
         return FailOutputs(never=True)
     return AddOutputs(sum=0.0, count=0)  # type: ignore[return-value]

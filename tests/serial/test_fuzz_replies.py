@@ -40,9 +40,9 @@ from microalign.devices.serial.mp285 import MP285, STEP_UM, MP285Params, parse_p
 from microalign.devices.serial.zaber import ZaberFocusStage, ZaberFocusStageParams, parse_reply
 from microalign.devices.sim.params import BenchParams
 from microalign.devices.sim.plugins import SimBench, SimFocusStage, SimManipulator, SimManipulatorParams
-from microalign.engine.clock import RealClock
-from microalign.engine.context import DeviceContext
-from microalign.engine.errors import DeviceError, DeviceFault, LimitError, TransportError
+from microalign.engine._core.clock import RealClock
+from microalign.engine._core.context import DeviceContext
+from microalign.engine._core.errors import DeviceError, DeviceFault, LimitError, TransportError
 
 TIMEOUT_S = 0.15
 """Every driver's reply timeout here."""

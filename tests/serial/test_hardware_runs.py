@@ -18,11 +18,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from support import ROOT, cli_env, ctrl_c_twice, run_cli
+from support import ROOT, cli_env, ctrl_c_twice, eventually, run_cli
 
 from microalign.devices.serial.mp285 import MP285, MP285Params
-from microalign.engine.clock import RealClock
-from microalign.engine.context import DeviceContext
+from microalign.engine._core.clock import RealClock
+from microalign.engine._core.context import DeviceContext
 
 MOVE = ROOT / "tests" / "fixtures" / "hardware" / "move.yaml"
 
@@ -32,7 +32,7 @@ class Emulator:
 
     def __init__(self, *args: str) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "microalign.engine.cli", "emulate", *args, "--json"],
+            [sys.executable, "-m", "microalign.engine", "emulate", *args, "--json"],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -170,7 +170,7 @@ def test_ctrl_c_during_a_move_interrupts_the_controller(emulate, tmp_path: Path)
         [
             sys.executable,
             "-m",
-            "microalign.engine.cli",
+            "microalign.engine",
             "run",
             str(MOVE),
             "--set",
@@ -187,14 +187,16 @@ def test_ctrl_c_during_a_move_interrupts_the_controller(emulate, tmp_path: Path)
         env=cli_env(),
         cwd=ROOT,
     )
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:  # wait until the move is under way
+
+    def moving() -> Path | None:
         runs = list(tmp_path.glob("*/events.jsonl"))
-        if runs and '"step_started"' in runs[0].read_text():
-            break
-        time.sleep(0.05)
+        return runs[0].parent if runs and '"step_started"' in runs[0].read_text() else None
+
+    run_dir = eventually(moving, timeout_s=30, what="the run to start its move", alive=proc)
+    # No condition to wait for here: the assertion below needs the manipulator to have travelled
+    # (at 1000 um/s, in real time), and its position cannot be asked while the run holds the port.
     time.sleep(0.8)
-    ctrl_c_twice(proc)
+    ctrl_c_twice(proc, run_dir)
     stdout, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 130, stderr
     result = json.loads(stdout)
@@ -206,7 +208,7 @@ def test_ctrl_c_during_a_move_interrupts_the_controller(emulate, tmp_path: Path)
 
 def test_emulate_prints_each_port_and_serves_until_terminated() -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "microalign.engine.cli", "emulate", "mp285"],
+        [sys.executable, "-m", "microalign.engine", "emulate", "mp285"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -328,7 +330,7 @@ def test_confirm_shows_the_preflight_moves_and_waits_for_the_operator(
     try:
         proc = subprocess.Popen(
             [
-                *(sys.executable, "-m", "microalign.engine.cli", "run", str(recipe), "--no-rrd"),
+                *(sys.executable, "-m", "microalign.engine", "run", str(recipe), "--no-rrd"),
                 *("--set", f"vars.port={port}", "--logs", str(tmp_path)),
             ],
             stdin=slave,

@@ -31,9 +31,9 @@ from microalign.devices.serial.mp285 import (
 from microalign.devices.serial.transport import SerialLink
 from microalign.devices.sim.params import BenchParams
 from microalign.devices.sim.plugins import SimBench, SimManipulator, SimManipulatorParams
-from microalign.engine.clock import RealClock
-from microalign.engine.context import DeviceContext
-from microalign.engine.errors import DeviceFault, LimitError, TransportError
+from microalign.engine._core.clock import RealClock
+from microalign.engine._core.context import DeviceContext
+from microalign.engine._core.errors import DeviceFault, LimitError, TransportError
 
 # ---------------------------------------------------------------------- the wire, pure
 

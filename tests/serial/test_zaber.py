@@ -41,9 +41,9 @@ from microalign.devices.serial.zaber import (
     parse_reply,
 )
 from microalign.devices.sim.plugins import SimBench, SimFocusStage, SimPlatform
-from microalign.engine.clock import RealClock
-from microalign.engine.context import DeviceContext, EmulationContext
-from microalign.engine.errors import DeviceFault, LimitError, TransportError
+from microalign.engine._core.clock import RealClock
+from microalign.engine._core.context import DeviceContext, EmulationContext
+from microalign.engine._core.errors import DeviceFault, LimitError, TransportError
 from microalign.engine.protocols import FocusStage, Platform
 
 TIMEOUT_S = 0.3

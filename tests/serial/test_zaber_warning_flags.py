@@ -18,9 +18,9 @@ from microalign.devices.serial.zaber import (
     emulate_focus_stage,
 )
 from microalign.devices.sim.plugins import SimBench, SimFocusStage, SimPlatform
-from microalign.engine.clock import FakeClock
-from microalign.engine.context import DeviceContext, EmulationContext
-from microalign.engine.errors import DeviceFault, TransportError
+from microalign.engine._core.clock import FakeClock
+from microalign.engine._core.context import DeviceContext, EmulationContext
+from microalign.engine._core.errors import DeviceFault, TransportError
 from microalign.engine.protocols import Warnings
 
 TIMEOUT_S = 0.3

@@ -17,8 +17,8 @@ from microalign.devices.sim.plugins import (
     SimManipulator,
     SimPlatform,
 )
-from microalign.engine.clock import FakeClock
-from microalign.engine.context import DeviceContext
+from microalign.engine._core.clock import FakeClock
+from microalign.engine._core.context import DeviceContext
 
 
 @dataclass

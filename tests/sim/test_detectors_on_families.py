@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from simhelpers import build_rig
 
-from microalign.engine.errors import MeasurementError
+from microalign.engine._core.errors import MeasurementError
 from microalign.plugins.vision.hole import find_hole_rim, locate_hole
 from microalign.plugins.vision.sphere import find_sphere_edge
 from microalign.plugins.vision.tip import locate_tip

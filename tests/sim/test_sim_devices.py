@@ -20,11 +20,11 @@ from microalign.devices.sim.plugins import (
     SimManipulator,
     SimPlatform,
 )
-from microalign.engine.clock import FakeClock
-from microalign.engine.context import DeviceContext
-from microalign.engine.errors import DeviceFault, LimitError
+from microalign.engine._core.clock import FakeClock
+from microalign.engine._core.context import DeviceContext
+from microalign.engine._core.errors import DeviceFault, LimitError
+from microalign.engine._core.registry import Registry, device_refs
 from microalign.engine.protocols import Camera, FocusStage, GroundTruth, Manipulator, Platform
-from microalign.engine.registry import Registry, device_refs
 
 KINDS = [
     (SimCamera, Camera),
@@ -277,7 +277,7 @@ def test_loading_the_plugin_imports_no_opencv() -> None:
 def test_a_cameras_true_calibration_is_accepted_as_a_recipe_gives_it() -> None:
     """Recipes are validated strictly from YAML/JSON data, where tuples arrive as lists."""
     from microalign.devices.sim.params import BenchParams
-    from microalign.engine.located_errors import validate_strict
+    from microalign.engine._recipe.located import validate_strict
 
     rows = [[-1.0, 0.0, 0.0], [0.0, -0.5, 0.8660254], [0.0, 0.8660254, 0.5]]
     params = validate_strict(

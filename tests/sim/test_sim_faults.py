@@ -19,8 +19,8 @@ from microalign.devices.sim.plugins import (
     SimManipulatorParams,
     SimPlatformParams,
 )
-from microalign.engine.errors import DeviceFault, LimitError
-from microalign.engine.located_errors import validate_strict
+from microalign.engine._core.errors import DeviceFault, LimitError
+from microalign.engine._recipe.located import validate_strict
 from microalign.engine.protocols import Warnings
 
 SMALL = {"cameras": {c: {"image_size_px": [96, 72]} for c in "LR"}}

@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 
 from microalign.devices.serial.emulators.pty import Fault, PtyEmulator
-from microalign.engine.errors import MicroalignError
+from microalign.engine import MicroalignError
 from microalign.engine.protocols import Manipulator
 
 __all__ = ["MP285Emulator"]

@@ -46,7 +46,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from microalign.devices.serial.emulators.pty import Fault, PtyEmulator
-from microalign.engine.errors import MicroalignError
+from microalign.engine import MicroalignError
 from microalign.engine.protocols import FocusStage, Platform, Warnings
 
 __all__ = [

@@ -10,12 +10,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from microalign.engine import DeviceContext, DeviceFault, FakeClock, LimitError, MeasurementError
-from microalign.engine.load import load_recipe
-from microalign.engine.observe import Observers
-from microalign.engine.plugins import Plugins, load_plugins
-from microalign.engine.run import RecordingOptions
-from microalign.engine.runner import Runner
+from microalign.engine import (
+    DeviceContext,
+    DeviceFault,
+    FakeClock,
+    LimitError,
+    MeasurementError,
+    Plugins,
+    load_plugins,
+)
+from microalign.engine.testing import run_recipe
 
 from microalign_example.light import Light, LightParams, RingLight
 from microalign_example.sharpness import normalized_variance, tenengrad
@@ -32,16 +36,12 @@ def plugins(monkeypatch: pytest.MonkeyPatch) -> Plugins:
 
 
 def test_the_recipe_is_sharper_in_focus(plugins: Plugins, tmp_path: Path) -> None:
-    compiled = load_recipe(RECIPE, plugins.registry, ["vars.seed=2"])
-    result = Runner(
-        compiled,
-        Observers(plugins.pm),
-        dry_run=True,
-        logs_dir=tmp_path / "logs",
-        clock=FakeClock(),  # the run's clock: sleeps (the light's settle_s) cost no time
-        recording=RecordingOptions(enabled=False),  # no run.rrd: faster
-        recipe_dir=RECIPE.parent,
-    ).run()
+    result = run_recipe(
+        RECIPE,
+        ["vars.seed=2"],
+        plugins=plugins,
+        logs_dir=tmp_path / "logs",  # the run's clock is a FakeClock: the light's settle_s costs no time
+    )
     assert result.status == "succeeded", result.summary["error"]
     out = result.summary["outputs"]
     assert out["sharp_tenengrad"] > 5 * out["blurred_tenengrad"]
@@ -76,3 +76,20 @@ def test_the_measures_prefer_a_sharp_edge() -> None:
     assert normalized_variance(sharp) > normalized_variance(blurred)
     with pytest.raises(MeasurementError, match="black"):
         normalized_variance(np.zeros((8, 8)))
+
+
+def test_the_command_reports_the_dac_step_and_refuses_a_bad_level_count(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import argparse
+
+    from microalign.engine import UsageError
+
+    from microalign_example.command import COMMAND
+
+    parser = argparse.ArgumentParser(prog="microalign ring-light")
+    COMMAND.add_arguments(parser)
+    assert COMMAND.run(parser.parse_args(["60", "--levels", "5"])) == 0
+    assert capsys.readouterr().out == "60 % asked, 50.000 % given (5 steps)\n"
+    with pytest.raises(UsageError, match="--levels 1: a DAC has 2 to 65536 steps"):
+        COMMAND.run(parser.parse_args(["60", "--levels", "1"]))

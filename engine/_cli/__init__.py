@@ -1,0 +1,1 @@
+"""The ``microalign`` command line and the console: parser, dispatch, commands, output."""
