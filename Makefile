@@ -30,7 +30,7 @@ test: sync
 check: typecheck
 	$(BIN)/lint-imports
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q -n auto --dist loadscope
+	$(BIN)/pytest -q -n auto --dist worksteal
 
 # The same checks in a fresh .venv-latest with the newest releases the bounds in pyproject.toml
 # allow, ignoring uv.lock: tells early that an upgrade breaks something, before the lock moves.

@@ -65,3 +65,10 @@ def no_leaked_threads():
     yield
     leaked = [t for t in set(threading.enumerate()) - before if t.is_alive() and not t.daemon]
     assert not leaked, f"test leaked threads: {leaked}"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tests marked slow first, the rest in their order: with the suite spread over the
+    cores (pytest-xdist), a long test started last would keep one core busy while the others
+    idle; started first, the short ones fill in around it."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

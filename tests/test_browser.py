@@ -333,6 +333,7 @@ def webgl(url: str) -> str:
     return url + ("&" if "?" in url else "?") + "renderer=webgl"
 
 
+@pytest.mark.slow
 def test_the_recording_shows_its_camera_frames_in_chromium(
     served: Served, browser: DevTools, tmp_path: Path
 ) -> None:

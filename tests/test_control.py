@@ -98,6 +98,7 @@ def assert_same_outputs(run: dict[str, Any], ref: dict[str, Any]) -> None:
     assert run["truth"] == ref["truth"]  # the bench ends in the same state
 
 
+@pytest.mark.slow
 def test_pause_mid_focus_holds_and_resumes_to_the_same_outputs(tmp_path, reference) -> None:
     proc = start(tmp_path)
     run_dir = run_dir_of(tmp_path, proc)
@@ -142,6 +143,7 @@ def test_pause_mid_focus_holds_and_resumes_to_the_same_outputs(tmp_path, referen
     assert f"{run_dir}: the run has finished (status succeeded)" in after.stderr
 
 
+@pytest.mark.slow
 def test_ctrl_c_pauses_mid_loop_and_ctl_resumes_to_the_same_outputs(tmp_path, reference) -> None:
     proc = start(tmp_path)
     run_dir = run_dir_of(tmp_path, proc)
@@ -234,6 +236,7 @@ class Terminal:
 
 
 @pytest.mark.parametrize("answer", ["r", "a"])
+@pytest.mark.slow
 def test_ctrl_c_at_a_terminal_asks_resume_or_abort(tmp_path, reference, answer) -> None:
     term = Terminal()
     try:

@@ -116,6 +116,7 @@ SIZES = ["200k", "3m", "6m"]
 
 
 @pytest.mark.parametrize("size", SIZES)
+@pytest.mark.slow
 def test_every_device_is_stopped_and_closed_on_a_full_disk(full_disk_runs, size: str) -> None:
     notes = (full_disk_runs[size] / "probe.log").read_text().split("\n")[:-1]
     for name in ("probe_a", "probe_b", "probe_c"):

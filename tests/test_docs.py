@@ -112,6 +112,7 @@ def test_every_example_is_in_the_guide() -> None:
 
 
 @pytest.mark.parametrize("path", referenced("docs/examples/"))
+@pytest.mark.slow
 def test_example_validates_and_dry_runs(path: str, tmp_path: Path) -> None:
     res = run_cli("validate", path, **USER_ENV)
     assert res.returncode == 0, res.stderr

@@ -177,6 +177,7 @@ def test_bad_recipes_are_refused_and_failures_are_reported(
     assert "is below min_tenengrad" in error["message"] and "internal error" not in error["message"]
 
 
+@pytest.mark.slow
 def test_the_examples_own_tests_pass(example: tuple[Path, Path]) -> None:
     copy, site = example
     proc = subprocess.run(

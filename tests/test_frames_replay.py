@@ -99,6 +99,7 @@ def aligned(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return Path(out.json()["run_dir"])
 
 
+@pytest.mark.slow
 def test_reexecuting_an_unchanged_recipe_reproduces_its_outputs_exactly(
     aligned: Path, tmp_path: Path
 ) -> None:
@@ -117,6 +118,7 @@ def test_reexecuting_an_unchanged_recipe_reproduces_its_outputs_exactly(
     assert json.loads((Path(report["run_dir"]) / "reexecution.json").read_text())["replay_of"] == str(aligned)
 
 
+@pytest.mark.slow
 def test_a_changed_recipe_is_diffed_and_its_distance_reported(aligned: Path, tmp_path: Path) -> None:
     out = run_cli(
         "replay",
@@ -135,6 +137,7 @@ def test_a_changed_recipe_is_diffed_and_its_distance_reported(aligned: Path, tmp
     assert "values differ:" in out.stdout and "outputs.final_angle_deg: " in out.stdout
 
 
+@pytest.mark.slow
 def test_a_watched_and_confirmed_run_reexecutes_identically(tmp_path: Path) -> None:
     """The run control does not get in a replay's way: the watch is left out (recorded frames
     do not fault), a confirm is answered yes (nothing moves) and its outputs are not compared."""
@@ -287,6 +290,7 @@ def test_a_missing_image_and_a_missing_set_are_named(tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.slow
 def test_frames_recorded_under_another_stage_name_are_refused_not_served_in_file_order(
     tmp_path: Path,
 ) -> None:

@@ -149,6 +149,7 @@ def replayed(own: tuple[Path, dict[str, Any]], tmp_path_factory: pytest.TempPath
     return out.json()
 
 
+@pytest.mark.slow
 def test_the_documented_snippet_writes_the_documented_format(own: tuple[Path, dict[str, Any]]) -> None:
     folder, _ = own
     frames = folder / "my_set" / "frames"
@@ -187,6 +188,7 @@ def test_a_shipped_recipe_measures_the_hole_on_ones_own_frames(
     assert kept.read_bytes() == PAPER.read_bytes()  # the calibration the new run used
 
 
+@pytest.mark.slow
 def test_the_documented_recipe_runs_with_microalign_run(
     own: tuple[Path, dict[str, Any]], replayed: dict[str, Any], tmp_path: Path
 ) -> None:
@@ -247,6 +249,7 @@ def test_a_stack_every_two_um_is_too_coarse_for_the_focus_search(
 # ---------------------------------------------------------------------- too far from the frames
 
 
+@pytest.mark.slow
 def test_a_search_beyond_the_frames_is_warned_of_and_refused_when_bounded(
     own: tuple[Path, dict[str, Any]], tmp_path: Path
 ) -> None:

@@ -28,6 +28,7 @@ def step_names(res) -> set[str]:
     return {s["name"] for s in json.loads(res.stdout)["steps"]}
 
 
+@pytest.mark.slow
 def test_entry_point_plugins_load_unless_autoload_is_off(entry_point_dir) -> None:
     path = os.pathsep.join([str(entry_point_dir), str(TESTS / "plugins")])
     on = run_cli("plugins", "--json", MICROALIGN_PLUGINS="", PYTHONPATH=path)

@@ -32,6 +32,7 @@ ALIGN = ROOT / "recipes" / "align_tube_to_hole.yaml"
         ),
     ],
 )
+@pytest.mark.slow
 def test_a_move_outside_the_real_limits_refuses_the_run_before_any_device_opens(
     tmp_path: Path, override: str, message: str
 ) -> None:
@@ -45,6 +46,7 @@ def test_a_move_outside_the_real_limits_refuses_the_run_before_any_device_opens(
     assert not list(tmp_path.iterdir())  # no run was started: no port was opened
 
 
+@pytest.mark.slow
 def test_a_run_within_the_limits_goes_on_to_the_real_devices(tmp_path: Path) -> None:
     plan = run_cli(
         "run", str(HARDWARE), "--plan", "--no-rrd", "--logs", str(tmp_path / "plan"), "--json", timeout=300
@@ -63,6 +65,7 @@ def test_a_run_within_the_limits_goes_on_to_the_real_devices(tmp_path: Path) -> 
     assert "pre-flight" not in skipped.stderr
 
 
+@pytest.mark.slow
 def test_plan_lists_every_commanded_move(tmp_path: Path) -> None:
     out = run_cli("run", str(ALIGN), "--plan", "--logs", str(tmp_path), "--json", timeout=300)
     assert out.returncode == 0, out.stderr
@@ -92,6 +95,7 @@ def test_plan_lists_every_commanded_move(tmp_path: Path) -> None:
     assert "  turn " in text.stdout and " rotate_to " in text.stdout
 
 
+@pytest.mark.slow
 def test_validate_deep_checks_the_moves(tmp_path: Path) -> None:
     ok = run_cli("validate", "--deep", str(HARDWARE), timeout=300)
     assert ok.returncode == 0, ok.stderr

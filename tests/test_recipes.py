@@ -16,6 +16,7 @@ def test_there_are_recipes() -> None:
 
 
 @pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)
+@pytest.mark.slow
 def test_recipe_validates_and_dry_runs(recipe: Path, tmp_path, rerun_env) -> None:
     assert run_cli("validate", str(recipe)).returncode == 0
     res = run_cli("run", str(recipe), "--dry-run", "--json", "--logs", str(tmp_path), HOME=rerun_env["HOME"])

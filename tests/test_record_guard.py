@@ -30,6 +30,7 @@ def test_a_run_folder_is_the_owners_whatever_the_umask(tmp_path: Path, shared: b
     assert stat.S_IMODE(path.stat().st_mode) == mode
 
 
+@pytest.mark.slow
 def test_run_share_makes_the_record_readable_by_others(tmp_path: Path) -> None:
     recipe = tmp_path / "r.yaml"
     recipe.write_text("name: r\nsteps:\n  - {id: hi, use: message, with: {text: hi}}\n")

@@ -73,6 +73,7 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, l
     return run_dir, summary(run_dir), events(run_dir)
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumes_into_the_same_record(interrupted, rerun_env) -> None:
     run_dir, before, old_events = interrupted
     assert before["status"] == "aborted"
@@ -125,6 +126,7 @@ def test_an_interrupted_run_resumes_into_the_same_record(interrupted, rerun_env)
     )
 
 
+@pytest.mark.slow
 def test_a_failed_run_resumes_with_a_corrected_value(tmp_path: Path) -> None:
     out = run_cli(
         "run",
@@ -152,6 +154,7 @@ def test_a_failed_run_resumes_with_a_corrected_value(tmp_path: Path) -> None:
     assert after["truth"]["hole_tube_angle_deg"] <= 0.05
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_after_repair(tmp_path: Path) -> None:
     run_dir = stop_after(start(tmp_path), tmp_path, 4, signal.SIGKILL)
     refused = run_cli("run", "--resume", str(run_dir))

@@ -128,6 +128,7 @@ def local(wall: float) -> datetime:
 
 
 # ------------------------------------------------------------------ find_runs
+@pytest.mark.slow
 def test_entries_hold_what_the_summaries_say(runs: Runs) -> None:
     by_dir = {e.run_dir: e for e in find_runs(runs.logs)}
     for name, s in runs.summaries.items():

@@ -64,6 +64,7 @@ def _settled(base: Sample) -> Sample:
     return now
 
 
+@pytest.mark.slow
 def test_consecutive_recorded_runs_leak_nothing(tmp_path: Path) -> None:
     from microalign.engine._core.manager import load_plugins
 

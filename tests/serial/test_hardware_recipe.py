@@ -37,6 +37,7 @@ def test_the_hardware_recipe_runs_the_simulated_recipes_steps() -> None:
     }
 
 
+@pytest.mark.slow
 def test_the_hardware_recipe_aligns_through_the_real_drivers_on_emulators(tmp_path: Path) -> None:
     out = run_cli("run", str(HARDWARE), "--emulate", "--logs", str(tmp_path), "--json", timeout=300)
     assert out.returncode == 0, out.stderr
