@@ -26,11 +26,14 @@ demo: sync
 test: sync
 	@$(MAKE) --no-print-directory check
 
-# Everything `make test` checks, against whatever $(VENV) holds.
+# Everything `make test` checks, against whatever $(VENV) holds. The tests run in two pytest-xdist
+# workers per core: many of them wait on a subprocess, a socket or a browser part of the time,
+# and the other worker fills it (measured on 2 cores: 4 workers beat 2).
+WORKERS    ?= $(shell $(PYTHON) -c "import os; print(2 * (os.cpu_count() or 1))")
 check: typecheck
 	$(BIN)/lint-imports
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q -n auto --dist worksteal
+	$(BIN)/pytest -q -n $(WORKERS) --dist worksteal
 
 # The same checks in a fresh .venv-latest with the newest releases the bounds in pyproject.toml
 # allow, ignoring uv.lock: tells early that an upgrade breaks something, before the lock moves.
