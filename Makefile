@@ -26,14 +26,13 @@ demo: sync
 test: sync
 	@$(MAKE) --no-print-directory check
 
-# Everything `make test` checks, against whatever $(VENV) holds. The tests run in two pytest-xdist
-# workers per core: many of them wait on a subprocess, a socket or a browser part of the time,
-# and the other worker fills it (measured on 2 cores: 4 workers beat 2).
-WORKERS    ?= $(shell $(PYTHON) -c "import os; print(2 * (os.cpu_count() or 1))")
+# Everything `make test` checks, against whatever $(VENV) holds. The tests run on every core
+# (pytest-xdist), the ones marked slow handed out first (tests/conftest.py). Measured on 2 cores:
+# 2 workers 475 s, 4 workers 511 s (they only contend).
 check: typecheck
 	$(BIN)/lint-imports
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q -n $(WORKERS) --dist worksteal
+	$(BIN)/pytest -q -n auto --dist load
 
 # The same checks in a fresh .venv-latest with the newest releases the bounds in pyproject.toml
 # allow, ignoring uv.lock: tells early that an upgrade breaks something, before the lock moves.
