@@ -16,6 +16,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
+from support import eventually
 
 from microalign.devices.serial.emulators.pty import Fault
 from microalign.devices.serial.emulators.zaber import (
@@ -547,8 +548,11 @@ def test_a_move_past_its_bound_is_stopped(chain: Chains, devices: Opener, sim: S
     assert time.monotonic() - t0 < 0.8
     assert type(info.value) is DeviceFault
     names_everything(info.value, "focus_L", "/2 1 move abs 2000", "still moving after", "BUSY")
-    time.sleep(0.05)
-    assert "/2 1 stop" in b"".join(emu.received).decode()
+    eventually(
+        lambda: "/2 1 stop" in b"".join(emu.received).decode(),
+        timeout_s=10,
+        what="the stop to reach the chain",
+    )
     assert 0 < sim.focus["L"].position_um() < 0.8 * 2000 * DEFAULT_UM_PER_STEP
 
 
@@ -631,8 +635,11 @@ def test_emulator_speaks_the_protocol(chain: Chains, raw: Callable[[str], Serial
     assert _ask(link, b"/2 1 warnings\n") == [b"@02 1 OK IDLE -- 00\r\n"]
     good = f"/2 1 move rel 10:{_cc('2 1 move rel 10')}\n".encode()
     assert _ask(link, good) == [b"@02 1 OK BUSY -- 0\r\n"]
-    time.sleep(0.02)
-    assert _ask(link, b"/2 1 get pos\n") == [b"@02 1 OK IDLE -- 10\r\n"]
+    eventually(
+        lambda: _ask(link, b"/2 1 get pos\n") == [b"@02 1 OK IDLE -- 10\r\n"],
+        timeout_s=10,
+        what="the axis to end its move at 10",
+    )
     link.write(b"/2 1 get pos:00\n", "bad checksum")  # dropped without a reply
     link.write(b"/9 1 get pos\n", "no such device")  # nobody answers
     assert link.read_for(0.1, "silence") == b""
@@ -647,8 +654,11 @@ def test_emulator_without_reference_reports_wr_until_homed(
     assert _ask(link, b"/3 1\n") == [b"@03 1 OK IDLE WR 0\r\n"]
     assert _ask(link, b"/3 1 warnings clear\n") == [b"@03 1 OK IDLE WR 01 WR\r\n"]
     _ask(link, b"/3 1 home\n")
-    time.sleep(0.02)
-    assert _ask(link, b"/3 1\n") == [b"@03 1 OK IDLE -- 0\r\n"]
+    eventually(
+        lambda: _ask(link, b"/3 1\n") == [b"@03 1 OK IDLE -- 0\r\n"],
+        timeout_s=10,
+        what="the axis to be homed",
+    )
     assert sim.focus["R"].position_um() == pytest.approx(0.0)
 
 
