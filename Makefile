@@ -27,12 +27,13 @@ test: sync
 	@$(MAKE) --no-print-directory check
 
 # Everything `make test` checks, against whatever $(VENV) holds. The tests run on every core
-# (pytest-xdist), the ones marked slow handed out first (tests/conftest.py). Measured on 2 cores:
-# 2 workers 475 s, 4 workers 511 s (they only contend).
+# (pytest-xdist), the ones marked slow handed out first (tests/conftest.py) and idle workers
+# taking over queued tests (worksteal). Measured on 2 cores, from fresh clones: loadscope 484 s,
+# worksteal 475 s, load 536 s, 4 workers 511 s (they only contend).
 check: typecheck
 	$(BIN)/lint-imports
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q -n auto --dist load
+	$(BIN)/pytest -q -n auto --dist worksteal
 
 # The same checks in a fresh .venv-latest with the newest releases the bounds in pyproject.toml
 # allow, ignoring uv.lock: tells early that an upgrade breaks something, before the lock moves.
