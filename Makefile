@@ -15,9 +15,12 @@ UV_ENV     := UV_PYTHON=$(PYTHON) UV_PYTHON_DOWNLOADS=never UV_PROJECT_ENVIRONME
 	$(PYTHON) -m venv .tools
 	.tools/bin/python -m pip install --quiet --disable-pip-version-check "uv==$(UV_VERSION)"
 
-# The locked environment: the project (editable) and its dev tools, exactly as uv.lock says.
+# The locked environment: the project (editable) and its dev tools, exactly as uv.lock says,
+# compiled to bytecode as it is installed. uv leaves that to the first import by default, and
+# where PYTHONDONTWRITEBYTECODE is set (as on many CI images) every process would compile numpy,
+# scipy, rerun and the rest again: about 2 s of each `microalign run`.
 sync: $(UV)
-	$(UV_ENV) $(UV) sync --locked --extra dev --quiet
+	$(UV_ENV) $(UV) sync --locked --extra dev --quiet --compile-bytecode
 
 # The whole closed-loop alignment on the simulated bench; prints each step and the result.
 demo: sync
@@ -29,8 +32,10 @@ test: sync
 # Everything `make test` checks, against whatever $(VENV) holds. The tests run on every core
 # (pytest-xdist), the ones marked slow handed out first (tests/conftest.py) and idle workers
 # taking over queued tests (worksteal). Measured on 2 cores, from fresh clones: loadscope 484 s,
-# worksteal 475 s, load 536 s, 4 workers 511 s (they only contend).
+# worksteal 475 s, load 536 s, 4 workers 511 s (they only contend). The project's own modules
+# are compiled first, as sync compiles the installed ones: most tests start `microalign` processes.
 check: typecheck
+	$(BIN)/python -m compileall -q engine plugins devices tests examples benchmarks
 	$(BIN)/lint-imports
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q -n auto --dist worksteal
