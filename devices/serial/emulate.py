@@ -82,8 +82,12 @@ def start_mp285(options: EmulatorOptions) -> PtyEmulator:
 
 def start_zaber(options: EmulatorOptions) -> PtyEmulator:
     """A Zaber chain: device 1 the platform (axis 1 theta_x, axis 2 theta_y), devices 2 and 3
-    the focus stages of cameras L and R."""
-    from microalign.devices.serial.emulators.zaber import bench_emulator
+    the focus stages of cameras L and R, moving at the drivers' default speeds."""
+    from microalign.devices.serial.emulators.zaber import (
+        BENCH_SPEED_DEG_PER_S,
+        BENCH_SPEED_UM_PER_S,
+        bench_emulator,
+    )
     from microalign.engine.protocols import FocusStage, Platform
 
     devices = _bench(options)
@@ -92,6 +96,9 @@ def start_zaber(options: EmulatorOptions) -> PtyEmulator:
         {2: cast(FocusStage, devices["focus_L"]), 3: cast(FocusStage, devices["focus_R"])},
         faults=_faults(options),
         homed=options.homed,
+        speed_um_per_s=BENCH_SPEED_UM_PER_S,
+        speed_deg_per_s=BENCH_SPEED_DEG_PER_S,
+        time_scale=options.time_scale,
     )
     return emulator.start() if not emulator.path else emulator
 

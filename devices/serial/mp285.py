@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from microalign.devices.serial.transport import ReplyTimeout, SerialLink
+from microalign.devices.serial.transport import ReplyTimeout, SerialLink, incomplete
 from microalign.engine import (
     DeviceContext,
     DeviceError,
@@ -72,6 +72,8 @@ ERRORS: dict[str, str] = {
     "*": "move interrupted",
 }
 """The one-character error replies the manuals and drivers document."""
+INTERRUPTED = (b"8\r", b"=\r", b"*\r")
+"""What an interrupted move answers in place of its CR (the manuals give '=', others '8', '*')."""
 
 Vec3 = tuple[float, float, float]
 Range = tuple[float, float]
@@ -203,6 +205,8 @@ class MP285:
         )
         self.status: Status | None = None
         self._last: Steps | None = None
+        self._stops = 0
+        """How many times stop() was called: a move is never sent again once it has been."""
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -232,6 +236,7 @@ class MP285:
         """
         if not self._link.is_open:
             return
+        self._stops += 1
         try:
             self._link.write(INTERRUPT, "interrupt")
             if self._link.lock.acquire(timeout=1.0):
@@ -294,38 +299,70 @@ class MP285:
         longest_um = math.dist(*zip(*self.params.limits_um, strict=True))
         wait = min(distance_um, longest_um) / self.params.speed_um_per_s + self.params.move_margin_s
         t0 = time.monotonic()
-        self._command(encode_move(steps), command, lambda c: self._ack(c, timeout_s=wait, moving=True))
+        reached = self._move(steps, command, t0 + wait, wait)
         log.debug("%s: moved %.2f um in %.3f s", self._name, distance_um, time.monotonic() - t0)
-        self._last = self._read_position(command + ", read back")
-        off = math.dist(self._last, steps) * STEP_UM
+        off = math.dist(reached, steps) * STEP_UM
         if off > self.params.tolerance_um:
-            got = ", ".join(f"{v:.2f}" for v in steps_to_um(self._last))
+            got = ", ".join(f"{v:.2f}" for v in steps_to_um(reached))
             raise DeviceFault(
                 self._name, command, None, f"the move ended at ({got}) um, {off:.2f} um from the target"
             )
 
     # ------------------------------------------------------------------ exchanges
+    def _move(self, steps: Steps, command: str, deadline: float, wait: float) -> Steps:
+        """Send the move, wait for its CR by ``deadline`` and read back where it ended.
+
+        A CR is no proof that the move has ended: line noise can be a CR too. The read-back
+        tells: had the move not ended, its ``c`` interrupts it (any byte does) and the
+        controller answers the interruption first. The move is then sent again from where it
+        stopped, within the same deadline, unless stop() was called meanwhile.
+        """
+        stops = self._stops
+        while True:
+            self._command(encode_move(steps), command, lambda c: self._moved(c, deadline, wait))
+            reached, interrupted = self._read_back(command + ", read back")
+            self._last = reached
+            if not interrupted or math.dist(reached, steps) * STEP_UM <= self.params.tolerance_um:
+                return reached
+            if self._stops != stops:  # the run is ending: never move on
+                raise DeviceFault(self._name, command, None, "the move was stopped before it ended")
+            if time.monotonic() >= deadline:
+                raise self._unfinished(command, wait)
+            log.warning(
+                "%s: %s: a CR came before the move had ended (line noise?); moving on from (%s) um",
+                self._name,
+                command,
+                ", ".join(f"{v:.2f}" for v in steps_to_um(reached)),
+            )
+
     def _command(self, data: bytes, command: str, read: Callable[[str], Any]) -> Any:
         with self._link.lock:
             self._link.discard_input(command)
             self._link.write(data, command)
             return read(command)
 
-    def _ack(self, command: str, timeout_s: float | None = None, moving: bool = False) -> None:
-        try:
-            reply = self._link.read_until(CR, command, timeout_s, max_bytes=2)
-        except ReplyTimeout as exc:
-            if moving and exc.reply is None:
-                raise TransportError(
-                    self._name,
-                    command,
-                    None,
-                    f"the move did not finish within {timeout_s:g} s (stalled? the controller may need a reset)",
-                ) from None
-            raise
+    def _ack(self, command: str, timeout_s: float | None = None) -> None:
+        reply = self._link.read_until(CR, command, timeout_s, max_bytes=2)
         if reply == CR:
             return
         raise DeviceFault(self._name, command, reply, reply_error(reply) or "expected a lone CR")
+
+    def _moved(self, command: str, deadline: float, wait: float) -> None:
+        """The CR of a move, by ``deadline`` (``wait`` after the move was first sent)."""
+        try:
+            self._ack(command, timeout_s=max(0.0, deadline - time.monotonic()))
+        except ReplyTimeout as exc:
+            if exc.reply is None:
+                raise self._unfinished(command, wait) from None
+            raise
+
+    def _unfinished(self, command: str, wait: float) -> TransportError:
+        return TransportError(
+            self._name,
+            command,
+            None,
+            f"the move did not finish within {wait:g} s (stalled? the controller may need a reset)",
+        )
 
     def _status(self, command: str) -> Status:
         reply = self._fixed(STATUS_REPLY, command)
@@ -336,6 +373,27 @@ class MP285:
 
     def _read_position(self, command: str) -> Steps:
         reply = self._command(b"c" + CR, command, lambda c: self._fixed(POSITION_REPLY, c))
+        return self._position(reply, command)
+
+    def _read_back(self, command: str) -> tuple[Steps, bool]:
+        """The position after a move's CR, and whether the move had in fact not ended: then
+        the ``c`` interrupted it, and the interruption's reply comes ahead of the position,
+        or in its place (then the position is asked for again)."""
+        with self._link.lock:
+            self._link.discard_input(command)
+            self._link.write(b"c" + CR, command)
+            try:
+                reply = self._link.read_exact(POSITION_REPLY, command)
+            except ReplyTimeout as exc:
+                if exc.reply not in INTERRUPTED:
+                    raise self._short(exc, POSITION_REPLY, command) from None
+                return self._read_position(command), True
+            # 13 bytes ending in CR are a position, even one whose first bytes read '=' CR
+            if reply.endswith(CR) or reply[:2] not in INTERRUPTED:
+                return self._position(reply, command), False
+            return self._position(self._fixed(POSITION_REPLY, command, have=reply[2:]), command), True
+
+    def _position(self, reply: bytes, command: str) -> Steps:
         try:
             return parse_position(reply)
         except ValueError as exc:
@@ -343,19 +401,25 @@ class MP285:
                 self._name, command, reply, f"garbled position reply: {exc} (reset the controller?)"
             ) from None
 
-    def _fixed(self, n: int, command: str) -> bytes:
-        """Exactly ``n`` bytes (the payload may contain CR: never read "until CR")."""
+    def _fixed(self, n: int, command: str, have: bytes = b"") -> bytes:
+        """Exactly ``n`` bytes, ``have`` (already read) first: the payload may contain CR, so
+        never read "until CR"."""
         try:
-            return self._link.read_exact(n, command)
+            return have + self._link.read_exact(n - len(have), command)
         except ReplyTimeout as exc:
-            got = exc.reply if isinstance(exc.reply, bytes) else b""
-            if (meaning := reply_error(got)) is not None:
-                raise DeviceFault(self._name, command, got, meaning) from None
-            if got:
-                raise TransportError(
-                    self._name, command, got, f"short reply: {len(got)} of {n} bytes"
-                ) from None
-            raise
+            raise self._short(exc, n, command, have) from None
+
+    def _short(self, exc: ReplyTimeout, n: int, command: str, have: bytes = b"") -> DeviceError:
+        """What a read of ``n`` bytes that timed out means: an error reply, a reply that stopped
+        short (a slow or lost controller: it is a timeout, with how far the reply had come), or
+        no reply at all (``exc`` as it is)."""
+        got = have + (exc.reply if isinstance(exc.reply, bytes) else b"")
+        if (meaning := reply_error(got)) is not None:
+            return DeviceFault(self._name, command, got, meaning)
+        if got:
+            reason = incomplete(self._link.timeout_s, f"{len(got)} of {n} bytes")
+            return ReplyTimeout(self._name, command, got, reason)
+        return exc
 
 
 @hookimpl

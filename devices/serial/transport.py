@@ -22,7 +22,7 @@ import serial
 
 from microalign.engine import TransportError
 
-__all__ = ["ReplyTimeout", "SerialLink", "release_link", "shared_link"]
+__all__ = ["ReplyTimeout", "SerialLink", "incomplete", "release_link", "shared_link"]
 
 log = logging.getLogger("microalign.devices.serial")
 
@@ -33,6 +33,12 @@ _PORT_ERRORS = (OSError, serial.SerialException, termios.error)
 
 class ReplyTimeout(TransportError):
     """The deadline of a read passed; ``reply`` holds what had arrived (None: nothing)."""
+
+
+def incomplete(wait_s: float, got: str) -> str:
+    """The reason given when a reply began but stopped short of its end: the bytes that came
+    were not wrong, so it is reported as the timeout it is, with how far the reply had come."""
+    return f"no complete reply within {wait_s:g} s: got {got} (controller slow or disconnected?)"
 
 
 class SerialLink:
@@ -144,7 +150,9 @@ class SerialLink:
     def read_exact(self, n: int, command: str, timeout_s: float | None = None) -> bytes:
         """Exactly ``n`` bytes (never more: what follows stays for the next read), or
         :class:`ReplyTimeout` when the deadline passes first."""
-        return self._read(command, timeout_s, lambda buf: n - len(buf), f"{n} bytes")
+        return self._read(
+            command, timeout_s, lambda buf: n - len(buf), lambda buf: f"{len(buf)} of {n} bytes"
+        )
 
     def read_until(
         self, terminator: bytes, command: str, timeout_s: float | None = None, max_bytes: int = 4096
@@ -161,12 +169,17 @@ class SerialLink:
                 )
             return 1
 
-        return self._read(command, timeout_s, wanted, f"a reply ending in {terminator!r}")
+        return self._read(command, timeout_s, wanted, lambda buf: f"{len(buf)} byte(s) and no {terminator!r}")
 
     def _read(
-        self, command: str, timeout_s: float | None, wanted: Callable[[bytes], int], what: str
+        self,
+        command: str,
+        timeout_s: float | None,
+        wanted: Callable[[bytes], int],
+        got: Callable[[bytes], str],
     ) -> bytes:
-        """Read while ``wanted(buf)`` asks for more bytes (how many, at most), until a deadline."""
+        """Read while ``wanted(buf)`` asks for more bytes (how many, at most), until a deadline;
+        ``got(buf)`` says how far a reply that stopped short had come."""
         port = self._port(command)
         wait = self.timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + wait
@@ -175,11 +188,7 @@ class SerialLink:
             left = deadline - time.monotonic()
             if left <= 0:
                 log.debug("%s: %s <- %r (timed out)", self.device, command, buf)
-                reason = (
-                    f"no reply within {wait:g} s"
-                    if not buf
-                    else f"timed out after {wait:g} s waiting for {what}"
-                )
+                reason = f"no reply within {wait:g} s" if not buf else incomplete(wait, got(buf))
                 raise ReplyTimeout(self.device, command, buf or None, reason)
             try:
                 port.timeout = min(left, 0.25)  # pyserial reconfigures the port: it fails on a hang-up too

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
-from microalign.devices.serial.transport import ReplyTimeout, SerialLink
+from microalign.devices.serial.transport import ReplyTimeout, SerialLink, incomplete
 from microalign.engine import DeviceError, DeviceFault, TransportError
 
 __all__ = [
@@ -317,7 +317,7 @@ class ZaberAxis:
         if tail and not _printable(tail):
             reason = f"garbled reply: not Zaber ASCII (is the device at {BAUDRATE} baud, in ASCII mode?)"
         elif tail and timed_out:
-            reason = f"incomplete reply: the line did not end within {wait}"
+            reason = incomplete(self.timeout_s, f"{len(tail)} byte(s) of a line that did not end")
         elif tail:
             reason = f"incomplete reply: {exc.reason}"
         elif timed_out:

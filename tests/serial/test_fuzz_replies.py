@@ -32,11 +32,19 @@ from typing import Any
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support import eventually
 from test_fuzz_recipes import EXAMPLES, Tally, tally_fixture
 
 from microalign.devices.serial.emulators.mp285 import MP285Emulator
 from microalign.devices.serial.emulators.zaber import DEFAULT_UM_PER_STEP, ZaberEmulator
-from microalign.devices.serial.mp285 import MP285, STEP_UM, MP285Params, parse_position, reply_error
+from microalign.devices.serial.mp285 import (
+    INTERRUPTED,
+    MP285,
+    STEP_UM,
+    MP285Params,
+    parse_position,
+    reply_error,
+)
 from microalign.devices.serial.zaber import ZaberFocusStage, ZaberFocusStageParams, parse_reply
 from microalign.devices.sim.params import BenchParams
 from microalign.devices.sim.plugins import SimBench, SimFocusStage, SimManipulator, SimManipulatorParams
@@ -199,7 +207,7 @@ class Scripted:
         self.sent.append((data, b"".join(p for _, p in pieces)))
         for pause, piece in pieces:
             if pause:
-                time.sleep(pause)
+                time.sleep(pause)  # the physics: a reply trickling in at this pace, no condition
             self._write(piece)
 
     def refusal(self, valid: bytes) -> bytes:
@@ -226,13 +234,14 @@ class Scripted:
         then drain what the driver left unread until the line is quiet. (The pty hands a long
         write to the reader 4 kB at a time, so a driver's flush can end while the rest of an
         earlier reply is still on its way: it would be read as the next reply.)"""
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline:
-            with self._lock:  # type: ignore[attr-defined]
+
+        def answered() -> bool:
+            with self._lock:  # type: ignore[attr-defined]  # held while it answers what it read
                 fd = self._master  # type: ignore[attr-defined]
-                if fd < 0 or not select.select([fd], [], [], 0)[0]:
-                    break
-            time.sleep(0.002)
+                return fd < 0 or not select.select([fd], [], [], 0)[0]
+
+        eventually(answered, timeout_s=2.0, what="the emulator to read all the driver sent")
+        deadline = time.monotonic() + 2.0
         slave = self._slave  # type: ignore[attr-defined]  # the same input queue the driver reads
         while slave >= 0 and time.monotonic() < deadline and select.select([slave], [], [], QUIET_S)[0]:
             try:
@@ -318,17 +327,20 @@ def check_ended(
 
 # ---------------------------------------------------------------------- MP-285
 def open_patiently(dev: Any) -> None:
-    """Open with a few tries: the short reply timeout fuzzing needs is for the fuzzed calls; on
+    """Open until it works: the short reply timeout fuzzing needs is for the fuzzed calls; on
     a loaded machine the emulator's thread can miss it while the rig is being set up."""
-    for attempt in range(5):
+    failed: list[TransportError] = []
+
+    def opened() -> bool:
         try:
             dev.open()
-            return
-        except TransportError:
+        except TransportError as exc:
             dev.close()
-            if attempt == 4:
-                raise
-            time.sleep(0.2)
+            failed.append(exc)
+            return False
+        return True
+
+    eventually(opened, timeout_s=10, what=lambda: f"the device to open (last: {failed[-1]})")
 
 
 def _ctx(name: str, devices: dict[str, object]) -> DeviceContext:
@@ -366,6 +378,20 @@ def mp285_position_expected(sent: bytes) -> tuple[str, Any]:
     if len(sent) >= 13:
         return ("ok", parse_position(sent[:13])) if sent[12:13] == b"\r" else ("TransportError", None)
     return ("DeviceFault", None) if reply_error(sent) else ("TransportError", None)
+
+
+def mp285_read_back_expected(sent: bytes) -> tuple[str, Any]:
+    """What the driver must make of ``sent`` as the reply to the ``c`` after a move's CR. As
+    :func:`mp285_position_expected`, except for a reply that is no position and begins with an
+    interruption ('=' CR...): the ``c`` interrupted a move not yet ended, so the position must
+    follow it, or be asked for again if nothing does, and the move be sent again if it is not
+    there yet. The replies after the scripted ones are not mutated: "asked again" ends well."""
+    if sent[12:13] == b"\r" or sent[:2] not in INTERRUPTED:
+        return mp285_position_expected(sent)
+    rest = sent[2:]
+    if not rest or rest[12:13] == b"\r":
+        return "asked again", None
+    return "TransportError", None
 
 
 def _is_error(name: str, expected: str) -> bool:
@@ -420,8 +446,10 @@ def test_mp285_move(mp285: MP285Rig, delta: tuple[float, float, float], script: 
     if ack[:1] == b"\r" and len(ack) > PTY_CHUNK:
         want = name  # the ack's tail may still be arriving when the read-back's flush ends
     elif ack[:1] == b"\r":
-        want, steps = mp285_position_expected(back)
-        if want == "ok":
+        want, steps = mp285_read_back_expected(back)
+        if want == "asked again":
+            want = "ok"
+        elif want == "ok":
             off = math.dist(steps, [round(v / STEP_UM) for v in target]) * STEP_UM
             want = "ok" if off <= mp285.dev.params.tolerance_um else "DeviceFault"
     elif len(ack) >= 2:

@@ -123,7 +123,11 @@ RUN_FAULTS = [
     ("interrupt@m", r"m \(move to .* um\): the controller replied error '=' \(move interrupted\)"),
     ("hangup@m", r"m \(move to .* um\): the port closed .*is the device still connected\?"),
     ("garbled@c*2", r"c \(get position\): garbled position reply: the reply does not end in CR"),
-    ("short@c*2", r"c \(get position\): short reply: 6 of 13 bytes \(got b'"),
+    (
+        "short@c*2",
+        r"c \(get position\): no complete reply within 0.5 s: got 6 of 13 bytes "
+        r"\(controller slow or disconnected\?\) \(got b'",
+    ),
     ("silent@a", r"a \(absolute mode\): no reply within 0.5 s"),
     ("late@s", r"s \(status\): garbled status block: the reply does not end in CR"),
 ]
@@ -274,7 +278,8 @@ ZABER_FAULTS = [
     ),
     (
         ["--fault", "zaber:short@get"],
-        r"/1 1 get limit.cycle.dist: incomplete reply: the line did not end within 0.5 s \(got b'@01 1 \d+ OK ID'\)",
+        r"/1 1 get limit.cycle.dist: no complete reply within 0.5 s: got \d+ byte\(s\) of a line that did not end "
+        r"\(controller slow or disconnected\?\) \(got b'@01 1 \d+ OK ID'\)",
     ),
     (["--fault", "zaber:late@poll"], r"/1 1: malformed reply: not ASCII .* \(got b'\\xff@01 1"),
     (

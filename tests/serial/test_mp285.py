@@ -14,11 +14,13 @@ import time
 from pathlib import Path
 
 import pytest
+from support import eventually
 
 from microalign.devices.serial.emulators.mp285 import MP285Emulator
 from microalign.devices.serial.emulators.pty import Fault, parse_fault
 from microalign.devices.serial.mp285 import (
     MP285,
+    STEP_UM,
     MP285Params,
     encode_move,
     encode_velocity,
@@ -28,7 +30,7 @@ from microalign.devices.serial.mp285 import (
     steps_to_um,
     um_to_steps,
 )
-from microalign.devices.serial.transport import SerialLink
+from microalign.devices.serial.transport import ReplyTimeout, SerialLink
 from microalign.devices.sim.params import BenchParams
 from microalign.devices.sim.plugins import SimBench, SimManipulator, SimManipulatorParams
 from microalign.engine._core.clock import RealClock
@@ -212,7 +214,7 @@ def test_stale_bytes_are_flushed_before_the_next_command(
     dev = bench.driver(emu)
     emu.faults.append(Fault("stale", "c"))
     dev.position_um()  # answered right, and a second copy of the reply waits in the buffer
-    time.sleep(0.05)
+    eventually(lambda: emu.unread() == 13, timeout_s=5, what="the stale copy in the driver's buffer")
     with caplog.at_level(logging.WARNING, logger="microalign.devices.serial"):
         dev.move_by((1.0, 0.0, 0.0))
     assert "discarded 13 stale byte(s)" in caplog.text
@@ -223,7 +225,14 @@ def test_stale_bytes_are_flushed_before_the_next_command(
 FAULTS = [
     # (fault, command, error class, message, reply shown)
     ("silent", "c", TransportError, r"c \(get position\): no reply within 0.3 s$", None),
-    ("short", "c", TransportError, r"c \(get position\): short reply: 6 of 13 bytes \(got b'", "6 bytes"),
+    (
+        "short",
+        "c",
+        ReplyTimeout,
+        r"c \(get position\): no complete reply within 0.3 s: got 6 of 13 bytes "
+        r"\(controller slow or disconnected\?\) \(got b'",
+        "6 bytes",
+    ),
     (
         "garbled",
         "c",
@@ -344,13 +353,62 @@ def test_stop_interrupts_a_move_in_progress(bench: Bench) -> None:
 
     mover = threading.Thread(target=move)
     mover.start()
-    time.sleep(0.3)
+    eventually(
+        lambda: emu.position_steps()[0] >= um_to_steps(start)[0] + 300 / STEP_UM,
+        timeout_s=5,
+        what="the move to have travelled 300 um",
+    )
     dev.stop()  # the interrupt byte goes out while the move holds the lock
     mover.join(timeout=3)
     assert emu.interrupts == 1
     assert start[0] + 200 < bench.sim.position_um()[0] < start[0] + 600
     # the move's own wait either saw '=' CR or lost it to stop()'s drain: never a silent success
     assert not errors or isinstance(errors[0], (DeviceFault, TransportError))
+
+
+class DropsTheInterruptingCommand(MP285Emulator):
+    """An MP-285 that, interrupted by a command, answers the interruption and drops the command
+    (the manuals do not say whether the controller then carries it out)."""
+
+    def feed(self, data: bytes) -> None:
+        if self.move is not None and data[:1] != b"\x03":
+            self._interrupt(time.monotonic())
+            return
+        super().feed(data)
+
+
+@pytest.mark.parametrize("emulator", [MP285Emulator, DropsTheInterruptingCommand], ids=["runs", "drops"])
+def test_a_stray_cr_during_a_move_neither_ends_it_nor_garbles_the_read_back(
+    bench: Bench, emulator: type[MP285Emulator], caplog: pytest.LogCaptureFixture
+) -> None:
+    """Line noise can be a CR: the read-back after it interrupts the move (any byte does), the
+    controller's '=' CR says the move had not ended, and the driver sends it again."""
+    emu = emulator(bench.sim, time_scale=1.0).start()
+    bench.emulators.append(emu)
+    dev = bench.driver(emu, move_margin_s=1.0)
+    x, y, z = dev.position_um()
+    target = (x + 300.0, y, z)  # 0.3 s at 1000 um/s: the driver waits 1.3 s at most
+    errors: list[Exception] = []
+
+    def move() -> None:
+        try:
+            dev.move_to(target)
+        except Exception as exc:
+            errors.append(exc)
+
+    mover = threading.Thread(target=move)
+    t0 = time.monotonic()
+    with caplog.at_level(logging.WARNING, logger="microalign.devices.serial.mp285"):
+        mover.start()
+        eventually(lambda: emu.move is not None, timeout_s=5, what="the move to be under way")
+        emu.send(b"\r")  # the stray byte, on the wire the driver reads
+        mover.join(timeout=5)
+    assert not mover.is_alive() and not errors, errors
+    assert time.monotonic() - t0 < 1.3 + 0.5
+    assert emu.interrupts == 1  # the read-back caught the move under way; it was sent again
+    assert b"".join(emu.received).count(encode_move(um_to_steps(target))) == 2
+    assert bench.sim.position_um() == pytest.approx(target, abs=0.021)
+    assert "a CR came before the move had ended" in caplog.text
 
 
 def test_an_unknown_command_gets_error_4(bench: Bench) -> None:

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 from support import eventually
 
+from microalign.devices.serial.emulate import EmulatorOptions, start_zaber
 from microalign.devices.serial.emulators.pty import Fault
 from microalign.devices.serial.emulators.zaber import (
     DEFAULT_CYCLE_DIST,
@@ -418,7 +419,7 @@ def test_moves_outside_the_limits_send_nothing(chain: Chains, devices: Opener) -
     emu = chain.start()
     stage = focus_L(devices, emu, limits_um=(-50.0, 50.0))
     platform = devices(ZaberPlatform, "platform", port=emu.path, timeout_s=TIMEOUT_S)
-    sent = len(emu.received)
+    sent = len(wire(emu))
     for bad in (50.5, -60.0, float("nan")):
         with pytest.raises(LimitError) as info:
             stage.move_to(bad)
@@ -427,8 +428,8 @@ def test_moves_outside_the_limits_send_nothing(chain: Chains, devices: Opener) -
         with pytest.raises(LimitError) as info:
             platform.rotate_to(angles)
         names_everything(info.value, "platform", "rotate_to(", "outside (-20.0, 20.0)")
-    time.sleep(0.02)
-    assert len(emu.received) == sent
+    stage.position_um()  # one exchange more: anything written before it has arrived by its reply
+    assert wire(emu)[sent:] == ["/2 1 get pos"]
 
 
 def test_platform_starts_both_axes_then_polls_and_reads_back(
@@ -527,7 +528,7 @@ def test_stop_mid_move_leaves_the_axis_where_it_was(chain: Chains, devices: Open
     mover = threading.Thread(target=move)
     t0 = time.monotonic()
     mover.start()
-    time.sleep(0.25)
+    eventually(lambda: emu.position_steps(2) >= 1000, timeout_s=5, what="the move to be a quarter done")
     stage.stop()
     mover.join(timeout=3)
     assert not mover.is_alive()
@@ -584,6 +585,35 @@ def test_emulator_hooks_share_one_chain_per_port(sim: Sim) -> None:
             dev.close()
         for close in reversed(closers):
             close()
+
+
+@pytest.mark.parametrize("time_scale", [0.0, 0.5])
+def test_emulate_zaber_moves_take_distance_over_speed_times_the_time_scale(time_scale: float) -> None:
+    """What ``microalign emulate zaber --time-scale`` serves: each move takes its real time (the
+    drivers' default speeds, 1000 um/s and 10 deg/s) times the scale; 0 ends it at once."""
+    emu = start_zaber(EmulatorOptions(time_scale=time_scale))
+    stage = ZaberFocusStage(
+        ZaberFocusStageParams(port=emu.path, device=2, timeout_s=TIMEOUT_S), _ctx("focus_L")
+    )
+    platform = ZaberPlatform(ZaberPlatformParams(port=emu.path, timeout_s=TIMEOUT_S), _ctx("platform"))
+
+    def seconds(move: Callable[[], None]) -> float:
+        t0 = time.monotonic()
+        move()
+        return time.monotonic() - t0
+
+    try:
+        stage.open()
+        platform.open()
+        # 300 um and 3 deg: 0.3 s each at time scale 1
+        took = [seconds(lambda: stage.move_to(300.0)), seconds(lambda: platform.rotate_to((3.0, -1.0)))]
+        assert stage.position_um() == pytest.approx(300.0, abs=DEFAULT_UM_PER_STEP)
+        assert platform.angles_deg() == pytest.approx((3.0, -1.0), abs=DEFAULT_DEG_PER_STEP)
+    finally:
+        stage.close()
+        platform.close()
+        emu.close()
+    assert all(0.3 * time_scale <= s < 0.3 * time_scale + 0.2 for s in took), took
 
 
 def test_registration_and_params(registry: Any) -> None:
@@ -683,7 +713,15 @@ def test_short_reply(chain: Chains, devices: Opener) -> None:
         stage.position_um()
     assert type(info.value) is ReplyTimeout
     assert time.monotonic() - t0 < TIMEOUT_S + MARGIN_S
-    names_everything(info.value, "focus_L", "/2 1 get pos", "incomplete reply", "got b'@02 1 ")
+    names_everything(
+        info.value,
+        "focus_L",
+        "/2 1 get pos",
+        "no complete reply within 0.3 s: got ",
+        " byte(s) of a line that did not end",
+        "(controller slow or disconnected?)",
+        "got b'@02 1 ",
+    )
     assert stage.position_um() == pytest.approx(0.0)
 
 
@@ -723,8 +761,9 @@ def test_stale_bytes_in_the_buffer_are_discarded(
 ) -> None:
     emu = chain.start()
     stage = focus_L(devices, emu, limits_um=(-100.0, 100.0))
-    emu.send(b"@02 1 42 OK IDLE -- 777\r\n@02 1 OK IDLE -- 5\r\n\xff\x00junk")
-    time.sleep(0.05)
+    stale = b"@02 1 42 OK IDLE -- 777\r\n@02 1 OK IDLE -- 5\r\n\xff\x00junk"
+    emu.send(stale)
+    eventually(lambda: emu.unread() == len(stale), timeout_s=5, what="the stale bytes in the driver's buffer")
     with caplog.at_level(logging.WARNING, logger="microalign.devices.serial"):
         assert stage.position_um() == pytest.approx(0.0)
     assert "discarded" in caplog.text and "stale byte" in caplog.text

@@ -78,8 +78,9 @@ class MP285Emulator(PtyEmulator):
     # ------------------------------------------------------------------ state
     def position_steps(self) -> tuple[int, int, int]:
         """Where the controller is, in microsteps (mid-move: where it has got)."""
-        if self.move is not None:
-            return self.move.at(time.monotonic())
+        move = self.move  # read once: tests ask from their own thread while the move may end
+        if move is not None:
+            return move.at(time.monotonic())
         x, y, z = (round(v / STEP_UM) for v in self.backend.position_um())
         return x, y, z
 

@@ -10,9 +10,12 @@ that take time).
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import select
+import struct
+import termios
 import threading
 import time
 import tty
@@ -152,6 +155,16 @@ class PtyEmulator:
             os.write(self._master, data)
         except OSError:  # the pty went away under us
             pass
+
+    def unread(self) -> int:
+        """How many bytes sent to the driver wait unread on its side of the pty: the
+        emulator's own slave descriptor shares the driver's input queue (tests wait on this
+        rather than sleeping)."""
+        with self._lock:
+            if self._slave < 0:
+                return 0
+            (n,) = struct.unpack("i", fcntl.ioctl(self._slave, termios.FIONREAD, b"\0" * 4))
+            return int(n)
 
     def take_fault(self, command: str, applies: Callable[[Fault], bool] | None = None) -> Fault | None:
         """The first pending fault for ``command`` (and for which ``applies`` holds, if given),

@@ -4,10 +4,10 @@
 with ``@01 1 [ID] OK IDLE -- data`` CRLF replies for every device added to it. Each axis is
 backed by an object satisfying an engine Protocol (a :class:`~microalign.engine.protocols.FocusStage`
 or one axis of a :class:`~microalign.engine.protocols.Platform`) through a linear unit mapping
-``value = offset + steps * unit_per_step``; a move takes ``distance / speed_steps_per_s`` (BUSY
-until then) and moves the backend when it completes. The wire formatting here is written
-independently of the driver in ``devices/serial/zaber.py``, so a bug in one is not mirrored in
-the other.
+``value = offset + steps * unit_per_step``; a move takes ``distance / speed`` times
+``time_scale`` (BUSY until then; an axis without a speed finishes on the next tick) and moves
+the backend when it completes. The wire formatting here is written independently of the driver
+in ``devices/serial/zaber.py``, so a bug in one is not mirrored in the other.
 
 Behaviour modelled on Zaber's ASCII protocol manual:
 
@@ -50,6 +50,8 @@ from microalign.engine import MicroalignError
 from microalign.engine.protocols import FocusStage, Platform, Warnings
 
 __all__ = [
+    "BENCH_SPEED_DEG_PER_S",
+    "BENCH_SPEED_UM_PER_S",
     "DEFAULT_CYCLE_DIST",
     "DEFAULT_DEG_PER_STEP",
     "DEFAULT_UM_PER_STEP",
@@ -65,6 +67,13 @@ DEFAULT_CYCLE_DIST = 1_536_000
 """Microsteps per revolution of a Zaber rotary stage (``limit.cycle.dist``)."""
 DEFAULT_DEG_PER_STEP = 360.0 / DEFAULT_CYCLE_DIST
 """Degrees per microstep for :data:`DEFAULT_CYCLE_DIST`."""
+BENCH_SPEED_UM_PER_S = 1000.0
+"""How fast ``microalign emulate zaber`` moves its focus stages: the driver's default
+``speed_um_per_s``, so that a move takes as long as the driver plans for (a real device's speed
+is its ``maxspeed`` setting)."""
+BENCH_SPEED_DEG_PER_S = 10.0
+"""How fast ``microalign emulate zaber`` turns its platform's axes: the driver's default
+``speed_deg_per_s``."""
 RESOLUTION = 64
 FLAG_PRIORITY = ("FS", "FZ", "FD", "FO", "FQ", "FE", "WR", "WH", "WL", "WS", "NI", "NC", "NR")
 MOTION_FAULTS = ("interrupt", "stall")
@@ -113,6 +122,8 @@ class _Axis:
     motion: _Motion | None = None
     backend_flags: Callable[[], tuple[str, ...]] | None = None
     """The backend's own warning flags (a simulated fault), read at every use."""
+    speed_steps_per_s: float | None = None
+    """How fast the axis moves (None: the chain's speed)."""
 
     def __post_init__(self) -> None:
         lo, hi = self.limits
@@ -153,8 +164,10 @@ class ZaberEmulator(PtyEmulator):
     """A chain of Zaber ASCII devices served on a pty (see the module docstring).
 
     ``faults`` are injected per command; ``homed=False`` makes every axis report WR until it
-    is homed; ``speed_steps_per_s`` sets how long moves take (None: they finish on the next
-    tick, a few ms); ``checksums=True`` appends a checksum to every reply.
+    is homed; ``speed_steps_per_s`` is the speed of every axis added without one of its own
+    (None: their moves finish on the next tick, a few ms); ``time_scale`` multiplies every
+    move's duration (0: moves finish at once); ``checksums=True`` appends a checksum to every
+    reply.
     """
 
     name = "zaber emulator"
@@ -165,13 +178,17 @@ class ZaberEmulator(PtyEmulator):
         *,
         homed: bool = True,
         speed_steps_per_s: float | None = None,
+        time_scale: float = 1.0,
         checksums: bool = False,
     ) -> None:
         super().__init__(faults)
         if speed_steps_per_s is not None and speed_steps_per_s <= 0:
             raise ValueError(f"speed_steps_per_s must be positive, not {speed_steps_per_s}")
+        if not time_scale >= 0:
+            raise ValueError(f"time_scale must be 0 or more, not {time_scale}")
         self.homed = homed
         self.speed_steps_per_s = speed_steps_per_s
+        self.time_scale = time_scale
         self.checksums = checksums
         self.devices: dict[int, dict[int, _Axis]] = {}
         self._buffer = b""
@@ -188,21 +205,37 @@ class ZaberEmulator(PtyEmulator):
         limits: tuple[float, float],
         cycle: int | None = None,
         flags: Callable[[], tuple[str, ...]] | None = None,
+        speed: float | None = None,
     ) -> None:
         """Add axis ``axis`` (1-9) to device ``address`` (1-99): ``read``/``write`` get and
         set the backend value, ``value = offset + steps * unit_per_step``; ``limits`` (backend
         units) give ``limit.min``/``limit.max``; ``cycle`` is ``limit.cycle.dist`` (rotary);
-        ``flags`` gives the backend's own warning flags (see the module docstring)."""
+        ``flags`` gives the backend's own warning flags (see the module docstring); ``speed``
+        (backend units per second) is how fast it moves (None: the chain's
+        ``speed_steps_per_s``)."""
         if not 1 <= address <= 99 or not 1 <= axis <= 9:
             raise ValueError(f"address must be 1-99 and axis 1-9, not {address} and {axis}")
         if not unit_per_step > 0:
             raise ValueError(f"the step size must be positive, not {unit_per_step}")
+        if speed is not None and not speed > 0:
+            raise ValueError(f"the speed must be positive, not {speed}")
+        steps_per_s = None if speed is None else speed / unit_per_step
         with self._lock:
             axes = self.devices.setdefault(address, {})
             if axis in axes:
                 raise ValueError(f"device {address} already has an axis {axis}")
             own = set() if self.homed else {"WR"}
-            axes[axis] = _Axis(read, write, unit_per_step, offset, limits, cycle, own, backend_flags=flags)
+            axes[axis] = _Axis(
+                read,
+                write,
+                unit_per_step,
+                offset,
+                limits,
+                cycle,
+                own,
+                backend_flags=flags,
+                speed_steps_per_s=steps_per_s,
+            )
 
     def add_focus_stage(
         self,
@@ -212,6 +245,7 @@ class ZaberEmulator(PtyEmulator):
         offset_um: float = 0.0,
         *,
         axis: int = 1,
+        speed_um_per_s: float | None = None,
     ) -> None:
         """Serve ``stage`` (an opened focus stage) as axis ``axis`` of device ``address``."""
         self.add_axis(
@@ -223,6 +257,7 @@ class ZaberEmulator(PtyEmulator):
             offset_um,
             stage.limits_um(),
             flags=_flags_of(stage),
+            speed=speed_um_per_s,
         )
 
     def add_platform(
@@ -237,10 +272,11 @@ class ZaberEmulator(PtyEmulator):
         y_address: int | None = None,
         y_deg_per_step: float | None = None,
         y_offset_deg: float | None = None,
+        speed_deg_per_s: float | None = None,
     ) -> None:
         """Serve ``platform``: theta_x as axis ``x_axis`` and theta_y as axis ``y_axis`` of
         device ``address`` (theta_y on ``y_address`` if given), both rotary with
-        ``limit.cycle.dist = round(360 / deg_per_step)``."""
+        ``limit.cycle.dist = round(360 / deg_per_step)``, each turning at ``speed_deg_per_s``."""
         lim_x, lim_y = platform.limits_deg()
 
         def put_x(value: float) -> None:
@@ -263,7 +299,13 @@ class ZaberEmulator(PtyEmulator):
                 lim_y,
             ),
         ):
-            self.add_axis(addr, ax, read, write, step, off, lim, round(360.0 / step), _flags_of(platform))
+            cycle = round(360.0 / step)
+            self.add_axis(addr, ax, read, write, step, off, lim, cycle, _flags_of(platform), speed_deg_per_s)
+
+    def position_steps(self, address: int, axis: int = 1) -> int:
+        """Where an axis is, in microsteps (mid-move: where it has got)."""
+        with self._lock:
+            return self.devices[address][axis].steps(time.monotonic())
 
     # ------------------------------------------------------------------ bytes in
     def feed(self, data: bytes) -> None:
@@ -402,8 +444,8 @@ class ZaberEmulator(PtyEmulator):
         if fault:
             target = start + int((target - start) / 2)
             flag = "NI" if fault == "interrupt" else "FS"
-        speed = self.speed_steps_per_s
-        duration = abs(target - start) / speed if speed else 0.0
+        speed = ax.speed_steps_per_s or self.speed_steps_per_s
+        duration = abs(target - start) / speed * self.time_scale if speed else 0.0
         ax.motion = _Motion(start, target, now, now + duration, flag, homing)
 
     def _stop(self, ax: _Axis, now: float) -> None:
@@ -444,16 +486,23 @@ def bench_emulator(
     faults: list[Fault] | None = None,
     homed: bool = True,
     speed_steps_per_s: float | None = None,
+    speed_um_per_s: float | None = None,
+    speed_deg_per_s: float | None = None,
+    time_scale: float = 1.0,
     um_per_step: float = DEFAULT_UM_PER_STEP,
     deg_per_step: float = DEFAULT_DEG_PER_STEP,
     checksums: bool = False,
 ) -> ZaberEmulator:
     """The standard chain: device 1 is the platform (axis 1 theta_x, axis 2 theta_y), each
     entry of ``focus_by_address`` (usually ``{2: focus_L, 3: focus_R}``) a one-axis focus
-    stage; offsets are 0, so device position 0 is backend position 0. Returned not yet
-    started: call ``start()`` (``path`` is then the port) or use it in a ``with`` block."""
-    emu = ZaberEmulator(faults, homed=homed, speed_steps_per_s=speed_steps_per_s, checksums=checksums)
-    emu.add_platform(1, platform, deg_per_step)
+    stage; offsets are 0, so device position 0 is backend position 0. The focus stages move at
+    ``speed_um_per_s``, the platform's axes at ``speed_deg_per_s`` (None: both at
+    ``speed_steps_per_s``). Returned not yet started: call ``start()`` (``path`` is then the
+    port) or use it in a ``with`` block."""
+    emu = ZaberEmulator(
+        faults, homed=homed, speed_steps_per_s=speed_steps_per_s, time_scale=time_scale, checksums=checksums
+    )
+    emu.add_platform(1, platform, deg_per_step, speed_deg_per_s=speed_deg_per_s)
     for address, stage in sorted(focus_by_address.items()):
-        emu.add_focus_stage(address, stage, um_per_step)
+        emu.add_focus_stage(address, stage, um_per_step, speed_um_per_s=speed_um_per_s)
     return emu
