@@ -2,7 +2,7 @@
 
 The soak issue: ``recipes/align_tube_to_hole.yaml`` run ``runs`` times (200 by default) in this
 one process with the real :class:`Runner`, ``dry_run=True``, recorded as a user's run is
-(``RecordingOptions()``: the run record, ``run.rrd`` and ``frames/`` all on), into a temporary
+(the run record, ``run.rrd`` and ``frames/`` all on), into a temporary
 logs folder. Run ``k`` uses ``vars.seed=SEED0 + k`` (a new noise draw; the recipe is compiled
 again for every run, as a long-lived process serving runs would). Each run's folder (about
 100 MB) is deleted as soon as the run returns, so the disk does not fill.
@@ -79,7 +79,7 @@ def sample() -> Sample:
 def run_once(seed: int, logs: Path, plugins: Any, sets: tuple[str, ...] = ()) -> tuple[str | None, float]:
     """One recorded dry run of the alignment recipe, its folder deleted afterwards: ``(None,
     seconds)`` if it succeeded and aligned, else ``(why, seconds)``."""
-    from microalign.engine import RealClock, RecordingOptions
+    from microalign.engine import RealClock
     from microalign.engine.testing import make_runner
 
     runner = make_runner(
@@ -88,7 +88,7 @@ def run_once(seed: int, logs: Path, plugins: Any, sets: tuple[str, ...] = ()) ->
         plugins=plugins,
         logs_dir=logs,
         clock=RealClock(),
-        recording=RecordingOptions(),
+        options={},  # microalign's recorder with its defaults: run.rrd written
     )
     t0 = time.perf_counter()
     result = runner.run()

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,15 +79,9 @@ class FrameEntry:
 
 
 def _number_or_vector(value: Any) -> bool:
-    if isinstance(value, bool):
-        return False
-    if isinstance(value, int | float):
-        return math.isfinite(value)
-    return (
-        isinstance(value, list)
-        and bool(value)
-        and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value)
-    )
+    if isinstance(value, list):
+        return bool(value) and all(map(_finite, value))
+    return _finite(value)
 
 
 MAX_INDEX_BYTES = 64 << 20
@@ -110,7 +106,13 @@ def _read_small(path: Path, limit: int) -> bytes:
 
 
 def _finite(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    """A number a float holds: not a bool, NaN, an infinity or an integer past 1e308."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an integer of over 308 digits: JSON has no bound, a float has
+        return False
 
 
 def _range(v: Any) -> bool:
@@ -119,11 +121,14 @@ def _range(v: Any) -> bool:
 
 def _check_description(header: Path, name: str, entry: Any) -> None:
     """FrameSetError naming ``devices.json``, the device and the field, for a description the
-    files.* devices cannot use: ``limits`` a ``[low, high]`` pair (or one per axis), ``size_px``
-    two whole numbers of pixels, ``stacking`` a stacking order."""
+    files.* devices cannot use: ``kind`` a name, ``limits`` a ``[low, high]`` pair (or one per
+    axis), ``size_px`` two whole numbers of pixels, ``stacking`` a stacking order."""
     where = f"{header}: device {name!r}"
     if not isinstance(entry, dict):
         raise FrameSetError(f"{where}: a device is described by an object, not {json.dumps(entry)[:60]}")
+    kind = entry.get("kind")
+    if kind is not None and not isinstance(kind, str):
+        raise FrameSetError(f"{where}: 'kind' must be a device kind's name, not {json.dumps(kind)[:60]}")
     limits = entry.get("limits")
     if limits is not None and not (
         _range(limits) or (isinstance(limits, list) and limits and all(map(_range, limits)))
@@ -148,30 +153,66 @@ def _check_description(header: Path, name: str, entry: Any) -> None:
         )
 
 
+def _present(path: Path) -> bool:
+    """True if anything is at ``path``: a broken or looping symbolic link too (read, it is
+    refused, naming why; taken for absent, it would be ignored)."""
+    return path.is_symlink() or path.exists()
+
+
+def _lines(text: str) -> list[str]:
+    """The lines of a JSON Lines file: ended by LF, CRLF or CR only. ``str.splitlines`` also
+    ends them at U+2028, U+0085 and others, which a JSON string may hold raw."""
+    lines = re.split(r"\r\n|\r|\n", text)
+    return lines[:-1] if lines and not lines[-1] else lines
+
+
+def _json(text: str) -> Any:
+    """``json.loads``; a ValueError (a JSONDecodeError, or one that says why) for a number of over
+    4,300 digits or nesting deeper than the interpreter recurses, which json raises otherwise."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        raise
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+    except ValueError:  # from int(): more digits than the interpreter converts
+        raise ValueError(f"a number of over {sys.get_int_max_str_digits()} digits") from None
+
+
+def _inside(name: str) -> bool:
+    """A file name inside the set: relative, naming a file (not the folder), no ``..``, no NUL."""
+    path = Path(name)
+    return bool(path.parts) and "\0" not in name and not path.is_absolute() and ".." not in path.parts
+
+
 def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
     """The entries of ``folder/frames.jsonl`` and the ``devices`` of ``devices.json`` (empty if
     absent); :class:`FrameSetError` names the file, line and field of the first problem."""
     index = folder / FRAMES_INDEX
-    if not index.exists():
+    if not _present(index):
         raise FrameSetError(f"{folder}: not a frame set (no {FRAMES_INDEX})")
     entries: list[FrameEntry] = []
-    text = _read_small(index, MAX_INDEX_BYTES).decode("utf-8", errors="replace").splitlines()
+    decoded = _read_small(index, MAX_INDEX_BYTES).decode("utf-8-sig", errors="replace")
+    text = _lines(decoded)
+    unended = not decoded.endswith(("\n", "\r"))  # only a last line without a line end can be torn
     for n, raw in enumerate(text, 1):
         if not raw.strip():
             continue
         where = f"{index}:{n}"
         try:
-            obj = json.loads(raw)
+            obj = _json(raw)
         except json.JSONDecodeError as exc:
-            if n == len(text):  # a run killed while writing its last line: the set ends before it
+            if n == len(text) and unended:  # a run killed while writing its last line: the set ends before it
                 break
             raise FrameSetError(f"{where}: not JSON ({exc.msg} at column {exc.colno})") from None
+        except ValueError as exc:
+            raise FrameSetError(f"{where}: not JSON ({exc})") from None
         if not isinstance(obj, dict):
             raise FrameSetError(f"{where}: a line is a JSON object, not {type(obj).__name__}")
         camera, name, state = obj.get("camera"), obj.get("file"), obj.get("state", {})
         if not isinstance(camera, str) or not camera:
             raise FrameSetError(f"{where}: 'camera' must be a camera's name, not {camera!r}")
-        if not isinstance(name, str) or not name or Path(name).is_absolute() or ".." in Path(name).parts:
+        if not isinstance(name, str) or not _inside(name):
             raise FrameSetError(f"{where}: 'file' must be a file name inside the set, not {name!r}")
         if not isinstance(state, dict) or not all(_number_or_vector(v) or v is None for v in state.values()):
             raise FrameSetError(
@@ -182,8 +223,8 @@ def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
         meta = obj.get("meta", {})
         if not isinstance(seq, int) or isinstance(seq, bool):
             raise FrameSetError(f"{where}: 'seq' must be a whole number, not {seq!r}")
-        if not isinstance(t_s, int | float) or isinstance(t_s, bool):
-            raise FrameSetError(f"{where}: 't_s' must be a number, not {t_s!r}")
+        if not _finite(t_s):
+            raise FrameSetError(f"{where}: 't_s' must be a finite number (seconds), not {t_s!r}")
         if not isinstance(meta, dict):
             raise FrameSetError(f"{where}: 'meta' must be an object, not {meta!r}")
         clean = {k: v for k, v in state.items() if v is not None}
@@ -192,18 +233,74 @@ def read_frame_set(folder: Path) -> tuple[list[FrameEntry], dict[str, Any]]:
         raise FrameSetError(f"{index}: no frames")
     devices: dict[str, Any] = {}
     header = folder / DEVICES
-    if header.exists():
+    if _present(header):
         try:
-            loaded = json.loads(_read_small(header, MAX_HEADER_BYTES).decode("utf-8", errors="replace"))
+            loaded = _json(_read_small(header, MAX_HEADER_BYTES).decode("utf-8-sig", errors="replace"))
         except json.JSONDecodeError as exc:
             raise FrameSetError(f"{header}:{exc.lineno}: not JSON ({exc.msg})") from None
+        except ValueError as exc:
+            raise FrameSetError(f"{header}: not JSON ({exc})") from None
         found = loaded.get("devices", {}) if isinstance(loaded, dict) else None
         if not isinstance(found, dict):
             raise FrameSetError(f"{header}: 'devices' must be an object")
         for name, entry in found.items():
             _check_description(header, name, entry)
         devices = found
+    _check_consistent(index, header, entries, devices)
     return entries, devices
+
+
+_READINGS = {
+    "focus_stage": "a number (um)",
+    "platform": "[theta_x, theta_y] (deg)",
+    "manipulator": "[x, y, z] (um)",
+}
+_SHAPE_OF_KIND = {"focus_stage": 0, "platform": 2, "manipulator": 3}
+
+
+def _shape(value: Any) -> int:
+    """0 for a number, else the length of a list of numbers."""
+    return len(value) if isinstance(value, list) else 0
+
+
+def _check_consistent(
+    index: Path, header: Path, entries: list[FrameEntry], devices: Mapping[str, Any]
+) -> None:
+    """FrameSetError, naming the line, for a device recorded as a number in one frame and a list
+    in another (no distance picks between them: the first frame would be served for every
+    position); and, naming ``devices.json`` and the line, for a ``kind`` that the frames
+    contradict: a camera with a position in ``state``, a moving device with frames of its own or
+    with readings of another kind's shape."""
+    first: dict[str, FrameEntry] = {}
+    for entry in entries:
+        for key, value in entry.state.items():
+            seen = first.setdefault(key, entry)
+            if _shape(seen.state[key]) != _shape(value):
+                raise FrameSetError(
+                    f"{index}:{entry.line}: 'state' gives {key} {json.dumps(value)[:60]}, but line {seen.line} "
+                    f"gives it {json.dumps(seen.state[key])[:60]}: a device's readings are all numbers or all "
+                    "lists of one length"
+                )
+    cameras = {e.camera: e for e in reversed(entries)}  # each camera's first frame
+    for name, described in devices.items():
+        kind = described.get("kind")
+        if kind == "camera" and name in first:
+            raise FrameSetError(
+                f"{header}: device {name!r} is a camera, but {index}:{first[name].line} records a position "
+                f"of it in 'state'"
+            )
+        if kind not in _SHAPE_OF_KIND:
+            continue
+        if name in cameras:
+            raise FrameSetError(
+                f"{header}: device {name!r} is a {kind}, but {index}:{cameras[name].line} is a frame of a "
+                f"camera of that name"
+            )
+        if name in first and _shape(first[name].state[name]) != _SHAPE_OF_KIND[kind]:
+            raise FrameSetError(
+                f"{header}: device {name!r} is a {kind}, which reads {_READINGS[kind]}, but "
+                f"{index}:{first[name].line} records it as {json.dumps(first[name].state[name])[:60]}"
+            )
 
 
 def _show(position: Any) -> str:
@@ -333,6 +430,11 @@ class FrameSet:
             if name in entry.state:
                 return entry.state[name]
         return None
+
+    def recorded(self, name: str) -> list[Any]:
+        """Every position the set has device ``name`` at (its frames' states, its start), each once."""
+        found = [self.initial(name), *(e.state.get(name) for e in self.entries)]
+        return list({json.dumps(p): p for p in found if p is not None}.values())
 
     def described(self, name: str, key: str) -> Any:
         """A field of device ``name`` in ``devices.json`` (None if absent)."""
@@ -481,8 +583,25 @@ class _FromSet:
         """Nothing to release."""
 
     def _limits(self, n: int) -> Any:
+        """``devices.json``'s limits of this device of ``n`` axes (open if it gives none): one
+        ``[low, high]`` pair, or ``n`` of them; DeviceError naming the file for another shape."""
         limits = self.set.described(self.key, "limits")
-        return limits if limits is not None else ([_OPEN] * n if n > 1 else _OPEN)
+        if limits is None:
+            return [_OPEN] * n if n > 1 else _OPEN
+        if not (
+            _range(limits)
+            if n == 1
+            else isinstance(limits, list) and len(limits) == n and all(map(_range, limits))
+        ):
+            shape = "[low, high]" if n == 1 else f"{n} [low, high] pairs, one per axis"
+            raise DeviceError(
+                self._name,
+                "limits",
+                None,
+                f"{self.set.folder / DEVICES}: device {self.key!r}: 'limits' must be {shape} for this device, "
+                f"not {json.dumps(limits)[:60]}",
+            )
+        return limits
 
     def _check(self, command: str, values: list[float], limits: list[Range]) -> None:
         for i, (v, (lo, hi)) in enumerate(zip(values, limits, strict=True)):
@@ -513,6 +632,7 @@ class FilesCamera(_FromSet):
             )
         self._size: tuple[int, int] | None = None
         self._kind: tuple[int, int, str] | None = None  # (width, height, dtype) of the frames served
+        self._first = ""  # the first frame served (file and line), which the others must be like
 
     def image_size_px(self) -> tuple[int, int]:
         """``(width, height)`` of the set's frames of this camera."""
@@ -556,6 +676,8 @@ class FilesCamera(_FromSet):
             raise DeviceFault(
                 self._name, "grab", None, f"{where} cannot be read: {exc.strerror or exc}"
             ) from None
+        if not data:  # OpenCV asserts on an empty buffer (cv2.error)
+            raise DeviceFault(self._name, "grab", None, f"{where} is empty, not an image")
         if data[:8] == _PNG and len(data) >= 24:
             width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
             if width * height > MAX_FRAME_PIXELS:
@@ -566,9 +688,16 @@ class FilesCamera(_FromSet):
                     f"{where} is a PNG of {width} x {height} pixels, over the {MAX_FRAME_PIXELS:,} "
                     "pixel limit (a decompression bomb?)",
                 )
-        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        try:
+            image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        except cv2.error:
+            image = None
         if image is None:
             raise DeviceFault(self._name, "grab", None, f"{where} is not an image OpenCV can read")
+        if image.dtype not in (np.uint8, np.uint16):  # a float or signed TIFF: no camera's counts
+            raise DeviceFault(
+                self._name, "grab", None, f"{where} is an image of {image.dtype}, not of 8 or 16-bit counts"
+            )
         if image.ndim == 3:
             image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
         self._same_as_the_others(image, where)
@@ -576,7 +705,8 @@ class FilesCamera(_FromSet):
 
     def _same_as_the_others(self, image: Any, where: str) -> None:
         """A frame of another size or depth than the camera's first (or than ``size_px`` in
-        ``devices.json``) is refused: served silently, it moves a focus curve's peak."""
+        ``devices.json``) is refused, naming both: served silently, it moves a focus curve's
+        peak; and the odd one may be the first."""
         height, width = image.shape[:2]
         kind = (int(width), int(height), str(image.dtype))
         if self._kind is None:
@@ -589,7 +719,7 @@ class FilesCamera(_FromSet):
                     f"{where} is {width} x {height} px, but devices.json gives camera {self.camera!r} "
                     f"size_px {described}",
                 )
-            self._kind = kind
+            self._kind, self._first = kind, where
             return
         if kind != self._kind:
             w0, h0, d0 = self._kind
@@ -598,7 +728,7 @@ class FilesCamera(_FromSet):
                 "grab",
                 None,
                 f"{where} is {width} x {height} px ({image.dtype}), but camera {self.camera!r}'s other "
-                f"frames are {w0} x {h0} px ({d0})",
+                f"frames are {w0} x {h0} px ({d0}), like its first, {self._first}",
             )
 
 
@@ -659,22 +789,44 @@ class FilesPlatform(_FromSet):
         return "Ry.Rx" if self.set.described(self.key, "stacking") == "Ry.Rx" else "Rx.Ry"
 
 
-@device("files.manipulator", params=_Member, simulated=True)
-class FilesManipulator(_FromSet):
-    """A manipulator of a frame set: holds the commanded position, which picks the frames."""
+class FilesManipulatorParams(_Member):
+    """Parameters of files.manipulator."""
 
-    def __init__(self, params: _Member, ctx: DeviceContext) -> None:
+    snap_um: float = Field(
+        0.025,
+        ge=0,
+        description="A target within this of a position the set has the manipulator at, on every axis (um), "
+        "is held at that position: a manipulator rounds its targets to its step (0.04 um on the simulated "
+        "bench and an MP-285), so that is where it went. 0: every target held as commanded.",
+    )
+
+
+@device("files.manipulator", params=FilesManipulatorParams, simulated=True)
+class FilesManipulator(_FromSet):
+    """A manipulator of a frame set: holds the commanded position, which picks the frames, or
+    the recorded position it rounds to (snap_um): an unchanged recipe reads back what the
+    recorded manipulator did, not what it was told."""
+
+    def __init__(self, params: FilesManipulatorParams, ctx: DeviceContext) -> None:
         super().__init__(params, ctx)
+        self._snap = params.snap_um
+        self._recorded = [
+            [float(v) for v in p] for p in self.set.recorded(self.key) if isinstance(p, list) and len(p) == 3
+        ]
         start = self.set.initial(self.key)
         self.set.hold(
             self.key, list(start) if isinstance(start, list) and len(start) == 3 else [0.0] * 3, "um"
         )
 
     def move_to(self, position_um: tuple[float, float, float]) -> None:
-        """Hold ``position_um`` (checked against the recorded limits)."""
+        """Hold ``position_um`` (checked against the recorded limits), or the recorded position
+        within ``snap_um`` of it (the nearest)."""
         values = [float(v) for v in position_um]
         self._check(f"move_to({tuple(values)!r})", values, list(self.limits_um()))
-        self.set.hold(self.key, values, "um")
+        near = [
+            p for p in self._recorded if all(abs(a - b) <= self._snap for a, b in zip(p, values, strict=True))
+        ]
+        self.set.hold(self.key, min(near, key=lambda p: math.dist(p, values)) if near else values, "um")
 
     def move_by(self, delta_um: tuple[float, float, float]) -> None:
         """Hold the position moved by ``delta_um``."""

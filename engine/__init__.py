@@ -30,6 +30,7 @@ if TYPE_CHECKING:
         EXIT_OK,
         EXIT_USAGE,
         Command,
+        RunOptions,
         UsageError,
         logs_dir,
     )
@@ -65,7 +66,7 @@ if TYPE_CHECKING:
     )
     from microalign.engine._core.events import (
         ControlEvent,
-        RecordingOptions,
+        RecordOptions,
         RepairedFile,
         RunInfo,
         RunStatus,
@@ -132,6 +133,7 @@ _EXPORTS = {
         "EXIT_FAILED",
         "EXIT_OK",
         "EXIT_USAGE",
+        "RunOptions",
         "UsageError",
         "logs_dir",
     ),
@@ -165,7 +167,7 @@ _EXPORTS = {
     ),
     "_core.events": (
         "ControlEvent",
-        "RecordingOptions",
+        "RecordOptions",
         "RepairedFile",
         "RunInfo",
         "RunStatus",
@@ -250,10 +252,11 @@ __all__ = [
     "Problem",
     "RealClock",
     "RecipeError",
-    "RecordingOptions",
+    "RecordOptions",
     "RepairedFile",
     "RunAborted",
     "RunInfo",
+    "RunOptions",
     "RunStatus",
     "StepContext",
     "StepInfo",

@@ -14,19 +14,20 @@ with no Rerun recording: a test pays only for the work it checks.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from microalign.engine._core.clock import Clock
     from microalign.engine._core.ctl import ControlServer
-    from microalign.engine._core.events import RecordingOptions
+    from microalign.engine._core.events import RecordOptions
     from microalign.engine._core.manager import Plugins
     from microalign.engine._run.control import RunControl, answer
     from microalign.engine._run.runner import Runner, RunResult
 
 __all__ = [
+    "NO_RECORDING",
     "ControlServer",
     "RunControl",
     "RunResult",
@@ -39,6 +40,9 @@ __all__ = [
     "run_recipe",
 ]
 
+NO_RECORDING: Mapping[str, Mapping[str, Any]] = {"recorder": {"rrd": False}}
+"""The options of a run without a Rerun recording (``microalign run --no-rrd``): the default here."""
+
 
 def make_runner(
     recipe: str | Path,
@@ -48,7 +52,8 @@ def make_runner(
     logs_dir: str | Path = "logs",
     dry_run: bool = True,
     clock: Clock | None = None,
-    recording: RecordingOptions | None = None,
+    record: RecordOptions | None = None,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
     emulate: bool = False,
 ) -> Runner:
     """Check and compile ``recipe`` (a path), with ``sets`` as ``--set`` overrides, into a runner
@@ -58,12 +63,14 @@ def make_runner(
     ``plugins`` is a loaded :class:`~microalign.engine.Plugins`, or module names to load beside
     the built-ins (and the installed ones, unless ``MICROALIGN_DISABLE_PLUGIN_AUTOLOAD=1``).
     ``clock`` defaults to a fresh :class:`~microalign.engine.FakeClock`; pass
-    :class:`~microalign.engine.RealClock` to let time pass as on a bench. ``recording`` defaults
-    to no ``run.rrd`` and every frame kept in ``frames/``. A recipe that does not check raises
+    :class:`~microalign.engine.RealClock` to let time pass as on a bench. ``record`` defaults to
+    every frame kept in ``frames/``. ``options`` are the plugins' own, by group, as ``microalign
+    run``'s option groups give them (``RunInfo.options``); they default to
+    :data:`NO_RECORDING`, microalign's recorder writing no ``run.rrd`` (quicker; a test of the
+    recording asks for it). A recipe that does not check raises
     :class:`~microalign.engine.RecipeError`.
     """
     from microalign.engine._core.clock import FakeClock
-    from microalign.engine._core.events import RecordingOptions
     from microalign.engine._core.manager import Plugins, load_plugins
     from microalign.engine._core.observers import Observers
     from microalign.engine._recipe.load import load_recipe
@@ -78,7 +85,8 @@ def make_runner(
         dry_run=dry_run,
         logs_dir=Path(logs_dir),
         clock=clock if clock is not None else FakeClock(),
-        recording=recording if recording is not None else RecordingOptions(enabled=False),
+        record=record,
+        options=NO_RECORDING if options is None else options,
         recipe_dir=path.resolve().parent,
         emulate=emulate,
     )
@@ -92,7 +100,8 @@ def run_recipe(
     logs_dir: str | Path = "logs",
     dry_run: bool = True,
     clock: Clock | None = None,
-    recording: RecordingOptions | None = None,
+    record: RecordOptions | None = None,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
     emulate: bool = False,
 ) -> RunResult:
     """Run ``recipe`` once (the arguments are :func:`make_runner`'s) and return how it ended:
@@ -105,7 +114,8 @@ def run_recipe(
         logs_dir=logs_dir,
         dry_run=dry_run,
         clock=clock,
-        recording=recording,
+        record=record,
+        options=options,
         emulate=emulate,
     ).run()
 

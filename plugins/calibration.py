@@ -315,6 +315,25 @@ def _camera(
     )
 
 
+def _a_calibration_file(src: Located) -> None:
+    """Refuse a file that is no calibration file at all (a recipe, a text file, a key given by
+    mistake) in one problem that quotes none of it: the checks of its fields would echo its
+    lines back (``got 'root:x:0:0:...'``, ``unknown key 'user:secret'``)."""
+    data = src.data
+    if isinstance(data, dict) and ("format" in data or "cameras" in data):
+        return
+    what = (
+        "it is empty"
+        if data is None
+        else "it holds no `format:` or `cameras:`"
+        if isinstance(data, dict)
+        else "it is not a mapping of keys"
+    )
+    raise src.error(
+        (), f"not a calibration file ({what}); one holds `format: {FORMAT}`, `made:` and `cameras:`"
+    )
+
+
 def load_calibration(path: str | Path, *, as_written: bool = False) -> Calibration:
     """Load and check a calibration file (format in the module docstring).
 
@@ -325,6 +344,7 @@ def load_calibration(path: str | Path, *, as_written: bool = False) -> Calibrati
     Raises :class:`~microalign.engine.RecipeError` with every problem found, each
     as ``FILE:LINE:COL: message``."""
     src = load_file(path)
+    _a_calibration_file(src)
     diag = Diagnostics()
     try:
         model = validate_strict(_File, src.data)

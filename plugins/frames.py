@@ -140,7 +140,7 @@ _RUNS_LOCK = threading.Lock()
 @hookimpl
 def microalign_run_started(run: RunInfo) -> None:
     """Open the run's frames folder and start its writer (unless frames are off)."""
-    if run.recording.frames:
+    if run.record.frames and not run.scratch:
         writer = _Writer(run)
         with _RUNS_LOCK:
             _RUNS[run.run_id] = writer

@@ -48,8 +48,19 @@ def test_analyze_prints_a_table() -> None:
         (["--e-px", "-1"], "e_px: Input should be greater than or equal to 0"),
         (["--calibration", "nowhere.yaml"], "calibration file nowhere.yaml not found"),
         (["--calibration", "papr"], "--calibration: no shipped calibration 'papr' (shipped: paper;"),
+        (["--calibration", "/dev/null"], "calibration file /dev/null is not a regular file (a directory,"),
+        (["--calibration", str(ROOT / "docs")], f"calibration file {ROOT / 'docs'} is not a regular file (a"),
     ],
-    ids=["short-vector", "one-camera", "unknown-camera", "negative-e", "no-file", "no-name"],
+    ids=[
+        "short-vector",
+        "one-camera",
+        "unknown-camera",
+        "negative-e",
+        "no-file",
+        "no-name",
+        "device",
+        "folder",
+    ],
 )
 def test_analyze_refuses_bad_input(args, message) -> None:
     if "--calibration" not in args:

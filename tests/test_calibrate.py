@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from support import ROOT
 
-from microalign.engine._core.events import RecordingOptions
 from microalign.engine._core.observers import Observers
 from microalign.engine._recipe.load import load_recipe
 from microalign.engine._run.runner import Runner
+from microalign.engine.testing import NO_RECORDING
 from microalign.plugins.calibration import load_calibration
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -37,7 +37,7 @@ def run(plugins, recipe: str, tmp_path: Path, *sets: str):
         Observers(plugins.pm),
         dry_run=True,
         logs_dir=tmp_path,
-        recording=RecordingOptions(enabled=False),
+        options=NO_RECORDING,
     ).run()
 
 

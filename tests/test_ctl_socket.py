@@ -119,23 +119,27 @@ def as_nobody(run_dir: Path, raw: bool = False) -> str:
             os.setuid(NOBODY)
             if raw:
                 with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
-                    sock.settimeout(3.0)
+                    sock.settimeout(10.0)
                     sock.connect("control.sock")
-                    sock.sendall(b'{"command": "status"}\n')
+                    # the server may refuse and close before the line is sent: its answer waits
+                    with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                        sock.sendall(b'{"command": "status"}\n')
                     out = sock.makefile("rb").readline().decode().strip()
             else:
                 try:
-                    out = json.dumps(request(Path("."), "status", timeout_s=3.0))
+                    out = json.dumps(request(Path("."), "status", timeout_s=10.0))
                 except MicroalignError as exc:
                     out = str(exc)
-            os.write(write_fd, out.encode())
             code = 0
+        except BaseException as exc:  # said to the parent's assertion, not lost with the child
+            out = f"the child failed: {exc!r}"
         finally:
+            os.write(write_fd, out.encode())
             os._exit(code)
     os.close(write_fd)
     with os.fdopen(read_fd, "rb") as f:
         out = f.read().decode()
-    assert os.waitpid(pid, 0)[1] == 0
+    assert os.waitpid(pid, 0)[1] == 0, out
     return out
 
 

@@ -3,18 +3,20 @@ record ends whole (or says what it lacks, and ``repair`` restores it with the ru
 
 The faults are real: the run's logs folder is a small tmpfs (mounted in a private user and mount
 namespace by ``unshare``, so no privilege is needed), filled by the run itself at several points:
-before its first frame, during its focus search, and later in it. Writes that fail at
-once come from ``/dev/full``, which answers every write with ENOSPC.
+before its first frame, during its focus search, and later in it, with the Rerun recording on
+(whose writer shares the disk) and off. Writes that fail at once come from ``/dev/full``, which
+answers every write with ENOSPC.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
 import textwrap
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -52,8 +54,10 @@ outputs:
 INNER = """
 set -u
 mount -t tmpfs -o size="$SIZE" none "$MNT" || exit 97
+start=$(date +%s.%N)
 "$MICROALIGN" -p toy_plugin run "$RECIPE" --dry-run --json $EXTRA --logs "$MNT/logs" > "$OUT/stdout" 2> "$OUT/stderr"
 echo $? > "$OUT/rc"
+echo "$start $(date +%s.%N)" > "$OUT/times"
 run=$(ls -d "$MNT"/logs/*/ 2>/dev/null | head -1)
 if [ -n "$run" ]; then
   "$MICROALIGN" repair "$run" > "$OUT/repair.stdout" 2> "$OUT/repair.stderr"
@@ -74,72 +78,97 @@ def _namespaces_work() -> bool:
     return probe.returncode == 0
 
 
+@dataclass(frozen=True)
+class Case:
+    """One dry run on a tmpfs of ``size``, with or without the Rerun recording."""
+
+    size: str
+    rrd: bool
+
+    @property
+    def id(self) -> str:
+        return self.size + ("-rrd" if self.rrd else "")
+
+
+# With the recording on (the default), Rerun's file writer shares the disk and is often the first
+# to find it full: at the first frame (2m: the record's 1 MiB reserve fits, and then one frame),
+# in the focus search (6m), or in the survey (12m), where its writer stops returning (its flush
+# times out: the hang once seen). Without it, the frames are (200k: no frame fits).
+CASES = [Case("200k", False), Case("2m", True), Case("6m", True), Case("12m", True)]
+RUN_TIMEOUT_S = 180
+
+
 @pytest.fixture(scope="module")
-def full_disk_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """One dry run per disk size, each filling its tmpfs at another point; their outputs."""
+def full_disk_runs(
+    tmp_path_factory: pytest.TempPathFactory, rerun_env: dict[str, str]
+) -> Callable[[Case], Path]:
+    """The outputs of a case's dry run, made on first use (``-k 3m-rrd`` runs one)."""
     if not _namespaces_work():
         pytest.skip("unshare cannot mount a tmpfs here (no user namespaces)")
     base = tmp_path_factory.mktemp("diskfull")
-    out: dict[str, Path] = {}
-    # with the Rerun recording on, a full disk can hang the process at its end in Rerun's own file
-    # sink (its flush never returns; seen 2 times in 6): an open bug, kept out of the suite
-    for size, extra in (("200k", "--no-rrd"), ("3m", "--no-rrd"), ("6m", "--no-rrd")):
-        case = base / size
-        (case / "mnt").mkdir(parents=True)
-        (case / "recipe.yaml").write_text(RECIPE.format(log=case / "probe.log"))
-        env = os.environ | {
-            "PYTHONPATH": str(ROOT / "tests" / "plugins"),  # toy.stage: a journal of open, stop, close
-            "SIZE": size,
-            "MNT": str(case / "mnt"),
-            "OUT": str(case),
-            "RECIPE": str(case / "recipe.yaml"),
-            "EXTRA": extra,
-            "MICROALIGN": str(MICROALIGN),
-            "RUST_LOG": "off",  # Rerun's own complaints about the full disk
-        }
-        try:
-            subprocess.run(
-                ["unshare", "-rm", "sh", "-c", INNER],
-                env=env,
-                stdin=subprocess.DEVNULL,
-                check=True,
-                timeout=180,
-            )
-        except subprocess.TimeoutExpired:  # say where it stood
-            said = (case / "stderr").read_text() if (case / "stderr").exists() else "(no stderr)"
-            pytest.fail(f"the run on a {size} disk did not end within 180 s; its stderr:\n{said}")
-        out[size] = case
+    done: dict[Case, Path] = {}
+
+    def run(case: Case) -> Path:
+        if case not in done:
+            done[case] = _run(base / case.id, case, rerun_env)
+        return done[case]
+
+    return run
+
+
+def _run(out: Path, case: Case, rerun_env: dict[str, str]) -> Path:
+    (out / "mnt").mkdir(parents=True)
+    (out / "recipe.yaml").write_text(RECIPE.format(log=out / "probe.log"))
+    env = rerun_env | {
+        "PYTHONPATH": str(ROOT / "tests" / "plugins"),  # toy.stage: a journal of open, stop, close
+        "SIZE": case.size,
+        "MNT": str(out / "mnt"),
+        "OUT": str(out),
+        "RECIPE": str(out / "recipe.yaml"),
+        "EXTRA": "" if case.rrd else "--no-rrd",
+        "MICROALIGN": str(MICROALIGN),
+    }
+    env.pop("RUST_LOG", None)  # the recorder keeps Rerun's own logger quiet about the full disk
+    try:
+        subprocess.run(
+            ["unshare", "-rm", "sh", "-c", INNER],
+            env=env,
+            stdin=subprocess.DEVNULL,
+            check=True,
+            timeout=RUN_TIMEOUT_S,
+        )
+    except subprocess.TimeoutExpired:  # say where it stood
+        said = (out / "stderr").read_text() if (out / "stderr").exists() else "(no stderr)"
+        pytest.fail(f"the run on a {case.id} disk did not end within {RUN_TIMEOUT_S} s; its stderr:\n{said}")
     return out
 
 
-SIZES = ["200k", "3m", "6m"]
-
-
-@pytest.mark.parametrize("size", SIZES)
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.id)
 @pytest.mark.slow
-def test_every_device_is_stopped_and_closed_on_a_full_disk(full_disk_runs, size: str) -> None:
-    notes = (full_disk_runs[size] / "probe.log").read_text().split("\n")[:-1]
+def test_every_device_is_stopped_and_closed_on_a_full_disk(full_disk_runs, case: Case) -> None:
+    notes = (full_disk_runs(case) / "probe.log").read_text().split("\n")[:-1]
     for name in ("probe_a", "probe_b", "probe_c"):
         assert [n.split()[1] for n in notes if n.split()[0] == name] == ["open", "stop", "close"], notes
 
 
-@pytest.mark.parametrize("size", SIZES)
-def test_the_run_says_the_disk_is_full_and_prints_its_result(full_disk_runs, size: str) -> None:
-    case = full_disk_runs[size]
-    stderr = (case / "stderr").read_text()
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.id)
+def test_the_run_says_the_disk_is_full_and_prints_its_result(full_disk_runs, case: Case) -> None:
+    out = full_disk_runs(case)
+    stderr = (out / "stderr").read_text()
     assert "Traceback" not in stderr and "internal error" not in stderr, stderr
-    assert (case / "rc").read_text().strip() == "1"
-    result = json.loads((case / "stdout").read_text())  # the result, whole, under --json
+    assert "\x1b[" not in stderr, stderr  # no coloured lines from Rerun's own logger
+    assert (out / "rc").read_text().strip() == "1"
+    result = json.loads((out / "stdout").read_text())  # the result, whole, under --json
     said = (result.get("error") or {}).get("message") or result.get("record_error") or ""
     assert "cannot write " in said and "No space left on device" in said, result
     assert result["status"] in ("failed", "succeeded")
 
 
-@pytest.mark.parametrize("size", SIZES)
-def test_the_record_ends_whole_with_the_runs_own_status(full_disk_runs, size: str) -> None:
-    case = full_disk_runs[size]
-    record = case / "record"
-    result = json.loads((case / "stdout").read_text())
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.id)
+def test_the_record_ends_whole_with_the_runs_own_status(full_disk_runs, case: Case) -> None:
+    out = full_disk_runs(case)
+    record = out / "record"
+    result = json.loads((out / "stdout").read_text())
     summary = json.loads((record / "summary.json").read_text())
     assert summary["status"] == result["status"]
     assert summary["error"] == result["error"]
@@ -155,8 +184,22 @@ def test_the_record_ends_whole_with_the_runs_own_status(full_disk_runs, size: st
     for line in index.read_text().splitlines() if index.exists() else []:
         assert (record / "frames" / json.loads(line)["file"]).stat().st_size > 0
     # a record that ended is not a kill: repair, while the disk is still full, says so
-    assert (case / "repair.rc").read_text().strip() == "1"
-    assert f"the run ended ({result['status']}): nothing to repair" in (case / "repair.stderr").read_text()
+    assert (out / "repair.rc").read_text().strip() == "1"
+    assert f"the run ended ({result['status']}): nothing to repair" in (out / "repair.stderr").read_text()
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c.rrd], ids=lambda c: c.id)
+def test_the_recording_that_found_the_disk_full_is_named_and_the_process_ends(
+    full_disk_runs, case: Case
+) -> None:
+    """Rerun's file writer stops at the first write that finds no room (its flush then fails,
+    or never returns): the recording stops there, is named as unfinished, and the run ends."""
+    out = full_disk_runs(case)
+    rrd = Path(json.loads((out / "stdout").read_text())["run_dir"]) / "run.rrd"
+    stderr = (out / "stderr").read_text()
+    assert f"the recording {rrd} could not be finished (Rerun's file writer failed: " in stderr, stderr
+    assert "the disk is full: free some space); the rest of the record does not depend on it" in stderr
+    assert (out / "record" / "run.rrd").stat().st_size > 0  # what was written stays
 
 
 def test_events_that_cannot_be_written_wait_and_are_named(tmp_path: Path) -> None:

@@ -115,7 +115,7 @@ def test_the_recipe_is_sharper_with_the_equator_in_focus(example: tuple[Path, Pa
     recipe = tmp_path / "sharpness.yaml"
     recipe.write_text((copy / "recipes" / "sharpness.yaml").read_text())
     args = ("run", str(recipe), "--dry-run", "--json", "--no-rrd", "--logs", str(tmp_path / "logs"))
-    res = microalign(site, *args, "--set", "vars.seed=3", cwd=tmp_path)
+    res = microalign(site, *args, "--set", "vars.seed=3", "--sharpness-csv", cwd=tmp_path)
     assert res.returncode == 0, res.stdout + res.stderr
     out = json.loads(res.stdout)
     assert out["status"] == "succeeded"
@@ -142,6 +142,15 @@ def test_the_recipe_is_sharper_with_the_equator_in_focus(example: tuple[Path, Pa
     assert lines[0]["label"] == "blurred.box" and lines[0]["camera"] == "cam_L"
     scalars = {e["value"]["name"] for e in events if e["event"] == "value" and e["kind"] == "Scalar"}
     assert {"blurred.tenengrad", "sharp.normalized_variance", "ring.intensity_pct"} <= scalars
+
+    # the plugin's own option of `run` reached its observer
+    rows = (Path(out["run_dir"]) / "sharpness.csv").read_text().splitlines()
+    assert [r.split(",")[:2] for r in rows[1:]] == [
+        ["blurred", repr(blurred["tenengrad"])],
+        ["sharp", repr(sharp["tenengrad"])],
+    ]
+    helped = microalign(site, "run", "--help", cwd=tmp_path)
+    assert "the example plugin:\n  --sharpness-csv" in helped.stdout, helped.stderr
 
 
 def test_bad_recipes_are_refused_and_failures_are_reported(
@@ -189,7 +198,7 @@ def test_the_examples_own_tests_pass(example: tuple[Path, Path]) -> None:
         env={**os.environ, "PYTHONPATH": str(site), "PYTHONDONTWRITEBYTECODE": "1"},
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "4 passed" in proc.stdout
+    assert "5 passed" in proc.stdout
 
 
 def blocks(text: str, lang: str) -> list[str]:

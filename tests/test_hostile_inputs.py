@@ -19,7 +19,9 @@ from support import run_cli
 from test_frames_replay import FOCUS_ON_SET, make_set
 
 from microalign.devices.files import MAX_FRAME_PIXELS, FrameSetError, read_frame_set
+from microalign.engine._core.errors import RecipeError
 from microalign.engine._recipe import expr
+from microalign.plugins.calibration import load_calibration
 
 BIG = "1" + "0" * 200  # 201 digits: a number the recipe loader accepts
 
@@ -246,4 +248,68 @@ def test_json_answers_even_when_no_run_folder_can_be_made(tmp_path: Path) -> Non
     assert (
         answer["error"]["message"]
         == f"cannot create a run folder under {tmp_path / 'file' / 'logs'}: Not a directory"
+    )
+
+
+PRIVATE_TEXT = "hunter2"
+"""What a file given as a calibration by mistake holds, which no message may show."""
+
+
+@pytest.mark.parametrize(
+    ("text", "what"),
+    [
+        (f"token {PRIVATE_TEXT}\nsecond line\n", "it is not a mapping of keys"),
+        (f"- {PRIVATE_TEXT}\n- b\n", "it is not a mapping of keys"),
+        (f"root:x:0:0:{PRIVATE_TEXT}:/root:/bin/bash\n", "it is not a mapping of keys"),
+        (
+            f"api_token: {PRIVATE_TEXT}\nuser:{PRIVATE_TEXT}:20228:0::\n",
+            "it holds no `format:` or `cameras:`",
+        ),
+        ("", "it is empty"),
+    ],
+)
+def test_a_file_that_is_no_calibration_file_is_refused_without_quoting_it(
+    tmp_path: Path, text: str, what: str
+) -> None:
+    """A text file, a password file or a key given as the calibration had its first line (or
+    every line, as unknown keys) printed in the error."""
+    path = tmp_path / "secret.yaml"
+    path.write_text(text)
+    with pytest.raises(RecipeError) as caught:
+        load_calibration(path)
+    assert str(caught.value) == (
+        f"{path}:1:1: not a calibration file ({what}); one holds `format: microalign.calibration/1`, "
+        "`made:` and `cameras:`"
+    )
+
+
+def test_an_unreadable_calibration_is_named_not_quoted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "secret.yaml"
+    path.write_text(f"token {PRIVATE_TEXT}\n")
+    path.chmod(0)
+    real_open = os.open
+
+    def refusing(file: object, flags: int, *args: object, **kwargs: object) -> int:
+        if os.path.realpath(file) == str(path):  # root reads a file of mode 0: refuse it as for a user
+            raise PermissionError(13, "Permission denied", str(file))
+        return real_open(file, flags, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(os, "open", refusing)
+    with pytest.raises(RecipeError) as caught:
+        load_calibration(path)
+    assert str(caught.value) == f"{path}:1:1: cannot read: Permission denied"
+
+
+def test_validate_names_a_calibration_that_is_no_calibration_file_without_quoting_it(tmp_path: Path) -> None:
+    (tmp_path / "secret.yaml").write_text(f"token {PRIVATE_TEXT}\n")
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text(
+        "name: r\ncalibration: ./secret.yaml\nsteps:\n  - {id: hi, use: message, with: {text: hi}}\n"
+    )
+    out = run_cli("validate", str(recipe))
+    assert out.returncode == 2 and PRIVATE_TEXT not in out.stdout + out.stderr
+    assert (
+        f"{tmp_path / 'secret.yaml'}:1:1: not a calibration file (it is not a mapping of keys)" in out.stderr
     )

@@ -8,6 +8,7 @@ once, so the first-run analytics notice never prints and the user's config is un
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import socket
 import subprocess
@@ -24,7 +25,7 @@ import pytest
 from support import assert_verifies, eventually, rrd_cli
 
 from microalign.engine import values as v
-from microalign.engine._core.events import RecordingOptions, RunInfo, StepInfo, StepResult
+from microalign.engine._core.events import RunInfo, StepInfo, StepResult
 from microalign.plugins.recorder import observer as recorder
 from microalign.plugins.recorder.viewer import rerun_executable
 
@@ -45,8 +46,16 @@ def frame(dtype: type = np.uint8, seed: int = 0, shape: tuple[int, int] = (96, 1
 
 
 def fake_run(tmp_path: Path, run_id: str = "run-1", **options: Any) -> RunInfo:
+    """A run as the recorder sees it, ``options`` its own (``run``'s: rrd, viewer, connect,
+    image_codec)."""
     return RunInfo(
-        run_id, "test-recipe", tmp_path / run_id, False, time.time(), RecordingOptions(**options), ("L", "R")
+        run_id,
+        "test-recipe",
+        tmp_path / run_id,
+        False,
+        time.time(),
+        options={"recorder": options},
+        cameras=("L", "R"),
     )
 
 
@@ -272,6 +281,82 @@ def test_a_crashed_process_keeps_every_finished_step(
     assert warned is None or "no footer" in str(warned[0].message)
 
 
+STUCK = """
+import os, sys, threading, time
+from pathlib import Path
+import numpy as np
+from microalign.engine import values as v
+from microalign.engine._core.events import RunInfo, StepInfo, StepResult
+from microalign.plugins.recorder import observer as recorder
+recorder.FLUSH_TIMEOUT_S = recorder.CLOSE_TIMEOUT_S = 1.0
+run_dir, where = Path(sys.argv[1]), sys.argv[2]
+run_dir.mkdir()
+os.mkfifo(run_dir / "run.rrd")  # opened, never read: once its pipe (64 KiB) is full, writes wait
+threading.Thread(target=os.open, args=(run_dir / "run.rrd", os.O_RDONLY), daemon=True).start()
+run = RunInfo("stuck", "t", run_dir, False, time.time(), cameras=("L",))
+recorder.microalign_run_started(run)
+step = StepInfo("grab", "grab", 0)
+recorder.microalign_step_started(run, step)
+if where == "step":  # 256 KiB of noise
+    noise = np.random.default_rng(0).integers(0, 255, (512, 512), dtype=np.uint8)
+    recorder.microalign_value_logged(run, step, v.Image("L", noise))
+try:
+    recorder.microalign_step_finished(run, step, StepResult("ok", 0.01))
+    recorder.microalign_run_finished(run, {"status": "failed", "error": "x" * 300_000})
+except OSError as exc:
+    print(f"{type(exc).__name__}: {exc}")
+"""
+
+
+@pytest.mark.parametrize(
+    ("where", "why"),
+    [
+        ("step", "Rerun's file writer failed: Flush timed out"),
+        ("end", "Rerun's file writer did not finish within 1 s"),
+    ],
+)
+def test_a_file_writer_that_never_returns_cannot_hang_the_process(
+    tmp_path: Path, where: str, why: str
+) -> None:
+    """A write that never returns (to a FIFO nobody reads: how a full disk once hung a run, made
+    certain): Rerun's flush at a step times out, or at the end its close, which joins the writer,
+    would wait for ever. Either way the recording stops there, named as unfinished, and the
+    process ends (Rerun's own exit handler, which would wait too, is not left to run)."""
+    start = time.monotonic()
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", STUCK, str(tmp_path / "run"), where],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the process hung: the recording's writer stuck at the {where}")
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert time.monotonic() - start < 30
+    rrd = tmp_path / "run" / "run.rrd"
+    assert proc.stdout.startswith(f"RecordingUnfinished: the recording {rrd} could not be finished ({why}")
+    assert proc.stdout.endswith("; the rest of the record does not depend on it\n")
+
+
+def test_a_recording_that_cannot_start_is_a_warning_and_the_run_goes_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """``/dev/full`` refuses Rerun's first write: one warning naming the file, no traceback."""
+    run = fake_run(tmp_path)
+    run.run_dir.mkdir()
+    (run.run_dir / "run.rrd").symlink_to("/dev/full")
+    with caplog.at_level(logging.WARNING):
+        recorder.microalign_run_started(run)
+    [said] = caplog.records
+    assert said.getMessage().startswith(
+        f"Rerun recorder: the recording {run.run_dir / 'run.rrd'} could not be started ("
+    )
+    assert "No space left on device" in said.getMessage() and said.exc_info is None
+    assert run.run_id not in recorder._RUNS
+    recorder.microalign_run_finished(run, {"status": "succeeded"})  # nothing left to close
+
+
 def test_runs_leave_no_threads_behind(tmp_path: Path) -> None:
     drive(fake_run(tmp_path, "warm-up"))  # rerun's process-wide threads start once
     process = psutil.Process()
@@ -279,7 +364,8 @@ def test_runs_leave_no_threads_behind(tmp_path: Path) -> None:
     for run_id in ("run-a", "run-b"):
         drive(fake_run(tmp_path, run_id))
     # a recording's native sink thread ends a moment after its file is closed (seen: up to ~0.5 s
-    # on a loaded machine): a thread that goes is not a leak, one still there after 10 s is
+    # on a loaded machine), as does the thread that closed it once joined (the warm-up's may still
+    # be counted in `before`): a thread that goes is not a leak, one still there after 10 s is
     eventually(
         lambda: process.num_threads() <= before[1],
         timeout_s=10,
@@ -288,7 +374,7 @@ def test_runs_leave_no_threads_behind(tmp_path: Path) -> None:
             f"Python threads started since: {set(threading.enumerate()) - before[0]})"
         ),
     )
-    assert (set(threading.enumerate()), process.num_threads()) == before
+    assert set(threading.enumerate()) == before[0]
     assert not recorder._RUNS
 
 
@@ -305,7 +391,7 @@ def test_live_viewers_out_of_reach_are_skipped_quickly(
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     url = f"rerun+http://127.0.0.1:{free_port()}/proxy"
     start = time.monotonic()
-    rrd = drive(fake_run(tmp_path, viewer=True, connect_url=url))
+    rrd = drive(fake_run(tmp_path, viewer=True, connect=url))
     assert time.monotonic() - start < 3.0  # an unreachable sink alone would cost 5 s and more
     assert_verifies(rerun_env, rrd)
     warnings = [t for level, t in log_lines(rrd) if level == "WARN"]
@@ -343,7 +429,7 @@ def test_streams_to_a_viewer_and_survives_it_going_away(
     tmp_path: Path, rerun_env: dict[str, str], grpc_server: tuple[subprocess.Popen[bytes], int]
 ) -> None:
     server, port = grpc_server
-    run = fake_run(tmp_path, connect_url=f"rerun+http://127.0.0.1:{port}/proxy")
+    run = fake_run(tmp_path, connect=f"rerun+http://127.0.0.1:{port}/proxy")
     recorder.microalign_run_started(run)
     steps = 0
 
@@ -380,10 +466,10 @@ def test_disabled_recording_and_import_cost_nothing(tmp_path: Path) -> None:
     code = f"""
 import sys, time
 from pathlib import Path
-from microalign.engine._core.events import RecordingOptions, RunInfo, StepInfo, StepResult
+from microalign.engine._core.events import RunInfo, StepInfo, StepResult
 from microalign.plugins.recorder import observer as recorder
 heavy = [m for m in ("rerun", "numpy") if m in sys.modules]
-run = RunInfo("off", "t", Path({str(tmp_path)!r}), False, 0.0, RecordingOptions(enabled=False))
+run = RunInfo("off", "t", Path({str(tmp_path)!r}), False, 0.0, options={{"recorder": {{"rrd": False}}}})
 recorder.microalign_run_started(run)
 recorder.microalign_step_finished(run, StepInfo("a", "b", 0), StepResult("ok", 0.0))
 recorder.microalign_run_finished(run, {{"status": "succeeded"}})

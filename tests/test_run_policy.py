@@ -18,12 +18,13 @@ from support import run_cli
 
 from microalign.engine import FakeClock, hookimpl
 from microalign.engine._core.errors import MicroalignError, RecipeError
-from microalign.engine._core.events import RecordingOptions
+from microalign.engine._core.events import RecordOptions
 from microalign.engine._core.observers import Observers
 from microalign.engine._recipe.load import load_recipe
 from microalign.engine._run.control import RunControl, Terminal
 from microalign.engine._run.preflight import preflight
 from microalign.engine._run.runner import Runner
+from microalign.engine.testing import NO_RECORDING
 
 HEAD = """
 name: policy
@@ -78,7 +79,8 @@ def run(
         Observers(plugins.pm),
         dry_run=dry_run,
         logs_dir=path.parent / "logs",
-        recording=RecordingOptions(enabled=False, frames=False),
+        record=RecordOptions(frames=False),
+        options=NO_RECORDING,
         recipe_dir=path.parent,
         control=control,
         clock=clock if clock is not None else FakeClock(),

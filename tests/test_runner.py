@@ -13,10 +13,10 @@ from support import cli_env, ctrl_c_twice, eventually
 from toy_plugin import journal_lines
 
 from microalign.engine import FakeClock
-from microalign.engine._core.events import RecordingOptions
 from microalign.engine._core.observers import Observers
 from microalign.engine._recipe.load import load_recipe
 from microalign.engine._run.runner import Runner
+from microalign.engine.testing import NO_RECORDING
 
 
 def write(tmp_path: Path, text: str, name: str = "r.yaml") -> Path:
@@ -35,7 +35,7 @@ def run(tmp_path: Path, plugins, text: str, *sets: str, dry_run: bool = True, cl
         dry_run=dry_run,
         logs_dir=tmp_path / "logs",
         clock=clock or FakeClock(),
-        recording=RecordingOptions(enabled=False),
+        options=NO_RECORDING,
         recipe_dir=tmp_path,
     )
     return runner.run()
@@ -284,9 +284,7 @@ def test_observer_failure_is_contained(tmp_path, plugins) -> None:
         )
         compiled = load_recipe(path, plugins.registry)
         obs = Observers(plugins.pm, on_error=seen.append)
-        result = Runner(
-            compiled, obs, dry_run=True, logs_dir=tmp_path / "logs", recording=RecordingOptions(enabled=False)
-        ).run()
+        result = Runner(compiled, obs, dry_run=True, logs_dir=tmp_path / "logs", options=NO_RECORDING).run()
     finally:
         plugins.pm.unregister(name="broken-observer")
     assert result.status == "succeeded"
@@ -313,3 +311,26 @@ def test_steps_cannot_reach_the_ground_truth(tmp_path) -> None:
     )
     with pytest.raises(MicroalignError, match="device 'bench' holds the simulation's ground truth"):
         ctx.device("bench", object)
+
+
+def test_outputs_that_are_lists_or_maps_of_references_are_filled_in(tmp_path: Path, plugins) -> None:
+    text = """
+    name: nested outputs
+    vars: {a: 2.0}
+    steps:
+      - {id: s, use: toy.add, with: {a: "${vars.a}", b: 1}}
+      - {id: t, use: toy.add, with: {a: "${s.sum}", b: 1}}
+    outputs:
+      sums: ["${s.sum}", "${t.sum}", 7]
+      both: {first: "${s.sum}", label: "${t.sum} um", deeper: [{n: "${t.sum * 2}"}]}
+      one: ${t.sum}
+    """
+    result = run(tmp_path, plugins, text)
+    assert result.status == "succeeded"
+    expected = {
+        "sums": [3.0, 4.0, 7],
+        "both": {"first": 3.0, "label": "4 um", "deeper": [{"n": 8.0}]},
+        "one": 4.0,
+    }
+    assert result.summary["outputs"] == expected
+    assert json.loads((result.run_dir / "summary.json").read_text())["outputs"] == expected

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from support import ROOT
 
-from microalign.engine._core.events import RecordingOptions
 from microalign.engine._core.observers import Observers
 from microalign.engine._recipe.load import load_recipe
 from microalign.engine._run.runner import Runner
+from microalign.engine.testing import NO_RECORDING
 
 PAPER = ROOT / "recipes" / "calibration" / "paper.yaml"
 HOLE = (-0.0599, 0.1073, 0.9924)
@@ -31,7 +31,7 @@ def run(tmp_path: Path, plugins, body: str, *sets: str):
         Observers(plugins.pm),
         dry_run=True,
         logs_dir=tmp_path / "logs",
-        recording=RecordingOptions(enabled=False),
+        options=NO_RECORDING,
         recipe_dir=tmp_path,
     ).run()
 

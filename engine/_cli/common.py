@@ -20,6 +20,7 @@ __all__ = [
     "EXIT_OK",
     "EXIT_USAGE",
     "Command",
+    "RunOptions",
     "UsageError",
     "entry_points",
     "logs_dir",
@@ -67,6 +68,33 @@ class Command:
 
     def __repr__(self) -> str:
         return f"Command({self.name!r})"
+
+
+class RunOptions:
+    """Options a plugin adds to ``microalign run``, for its own observers.
+
+    A distribution declares them in the ``microalign.run_options`` entry-point group, as
+    ``NAME = "module:ATTRIBUTE"`` naming a :class:`RunOptions`; the module is imported to build
+    the parser, so, as for a :class:`Command`, it imports only the standard library and the
+    facade at its top. ``add_arguments(group)`` adds the options to a group of ``run --help``
+    titled ``title``. The run carries what they parsed to as ``RunInfo.options[name]``: a dict
+    from each option's ``dest`` to its value (JSON values, so that a record can hold them). A run
+    started from Python has only the groups its caller gives, so a plugin reads its options with
+    its own defaults for the missing ones.
+    (A plain class, as :class:`Command`.)
+    """
+
+    __slots__ = ("add_arguments", "name", "title")
+
+    def __init__(
+        self, *, name: str, title: str, add_arguments: Callable[[argparse._ArgumentGroup], None]
+    ) -> None:
+        self.name = name
+        self.title = title
+        self.add_arguments = add_arguments
+
+    def __repr__(self) -> str:
+        return f"RunOptions({self.name!r})"
 
 
 def entry_points(group: str) -> list[tuple[str, str, str]]:

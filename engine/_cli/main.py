@@ -12,7 +12,7 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from microalign.engine._cli.common import (
     EXIT_ABORTED,
@@ -20,9 +20,12 @@ from microalign.engine._cli.common import (
     EXIT_OK,
     EXIT_USAGE,
     Command,
+    RunOptions,
     UsageError,
     entry_points,
 )
+
+_T = TypeVar("_T")
 
 BUILTIN_COMMANDS: tuple[str, ...] = (
     "microalign.plugins.recorder.replay:COMMAND",
@@ -32,6 +35,11 @@ BUILTIN_COMMANDS: tuple[str, ...] = (
 """The commands microalign's own plugins add, loaded like a third party's."""
 COMMAND_GROUP = "microalign.commands"
 """The entry-point group of commands: ``NAME = "module:ATTRIBUTE"``, naming a :class:`Command`."""
+BUILTIN_RUN_OPTIONS: tuple[str, ...] = ("microalign.plugins.recorder.options:RUN_OPTIONS",)
+"""The groups of ``run`` options microalign's own plugins add, loaded like a third party's."""
+RUN_OPTIONS_GROUP = "microalign.run_options"
+"""The entry-point group of ``run`` options: ``NAME = "module:ATTRIBUTE"``, naming a
+:class:`RunOptions`."""
 _AUTOLOAD_OFF_ENV = "MICROALIGN_DISABLE_PLUGIN_AUTOLOAD"  # as for plugins: no entry points at all
 
 
@@ -64,21 +72,24 @@ class _Version(argparse.Action):
         parser.exit()
 
 
-def _load_command(ref: str, origin: str) -> Command | None:
-    """The :class:`Command` that ``module:ATTRIBUTE`` names, or None (and a warning) if it cannot
-    be had: a broken plugin must not take the whole command line down."""
+def _load(ref: str, origin: str, kind: type[_T], what: str, default: str) -> _T | None:
+    """The ``kind`` (a :class:`Command` or :class:`RunOptions`) that ``module:ATTRIBUTE`` names,
+    or None (and a warning) if it cannot be had: a broken plugin must not take the whole command
+    line down."""
     import importlib
 
     module_name, _, attribute = ref.partition(":")
     try:
-        command = getattr(importlib.import_module(module_name), attribute or "COMMAND")
+        found = getattr(importlib.import_module(module_name), attribute or default)
     except Exception as exc:  # an installed plugin's bug: reported, and the others go on
-        print(f"warning: command {ref} ({origin}) not loaded: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"warning: {what} {ref} ({origin}) not loaded: {type(exc).__name__}: {exc}", file=sys.stderr)
         return None
-    if not isinstance(command, Command):
-        print(f"warning: command {ref} ({origin}) not loaded: not a microalign Command", file=sys.stderr)
+    if not isinstance(found, kind):
+        print(
+            f"warning: {what} {ref} ({origin}) not loaded: not a microalign {kind.__name__}", file=sys.stderr
+        )
         return None
-    return command
+    return found
 
 
 def _plugin_commands() -> dict[str, Command]:
@@ -91,7 +102,7 @@ def _plugin_commands() -> dict[str, Command]:
         ]
     found: dict[str, Command] = {}
     for ref, origin in refs:
-        command = _load_command(ref, origin)
+        command = _load(ref, origin, Command, "command", "COMMAND")
         if command is None:
             continue
         if command.name in COMMANDS or command.name in found:
@@ -112,24 +123,8 @@ def _add_command(sub: Any, command: Command | None) -> None:
     parser.set_defaults(plugin_command=command)
 
 
-def _parser() -> argparse.ArgumentParser:
-    plugin_commands = _plugin_commands()
-    p = argparse.ArgumentParser(
-        prog="microalign",
-        description="Vision-guided microassembly: run, check and replay YAML recipes.",
-    )
-    p.add_argument(
-        "-p",
-        "--plugin",
-        action="append",
-        default=[],
-        metavar="MODULE",
-        help="load a plugin module by name (repeatable)",
-    )
-    p.add_argument("-V", "--version", action=_Version, help="print the version and exit")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
-    r = sub.add_parser("run", help="run a recipe", description="Run a recipe and record it.")
+def _run_arguments(r: argparse.ArgumentParser) -> None:
+    """The options of ``run`` that are the engine's own (plugins add theirs: :func:`_run_options`)."""
     r.add_argument(
         "recipe", type=Path, nargs="?", help="a recipe file (YAML), or the name of a shipped recipe"
     )
@@ -158,20 +153,6 @@ def _parser() -> argparse.ArgumentParser:
         help="print one JSON object (run_dir, status, outputs, steps, truth) and nothing else",
     )
     _logs(r, "where run records go (default: $MICROALIGN_LOGS or ./logs)")
-    r.add_argument("--viewer", action="store_true", help="also stream to a live Rerun viewer it spawns")
-    r.add_argument(
-        "--connect",
-        metavar="URL",
-        default=None,
-        help="also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
-    )
-    r.add_argument(
-        "--image-codec",
-        choices=("lossless", "jpeg"),
-        default="lossless",
-        help="how images are stored in run.rrd (default lossless)",
-    )
-    r.add_argument("--no-rrd", action="store_true", help="do not write run.rrd (events and summary only)")
     r.add_argument(
         "--plan",
         action="store_true",
@@ -196,6 +177,72 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="answer yes to every confirm step (needed without a terminal)",
     )
+
+
+def _run_options(r: argparse.ArgumentParser) -> None:
+    """The plugins' groups of ``run`` options: microalign's own, then the
+    ``microalign.run_options`` entry points. A group whose ``add_arguments`` fails, or takes an
+    option ``run`` has already, is left out whole, with a warning: each is first tried on a
+    scratch parser, so that a failure cannot leave half a group behind in ``r``."""
+    refs = [(ref, "built in") for ref in BUILTIN_RUN_OPTIONS]
+    if not os.environ.get(_AUTOLOAD_OFF_ENV):
+        refs += [
+            (value, f"entry point {name!r} of {dist}")
+            for name, value, dist in entry_points(RUN_OPTIONS_GROUP)
+        ]
+    added: list[RunOptions] = []
+    dests: dict[str, list[str]] = {}
+    for ref, origin in refs:
+        options = _load(ref, origin, RunOptions, "run options", "RUN_OPTIONS")
+        if options is None:
+            continue
+        problem = "the name is taken" if options.name in dests else _tried(options, added)
+        if problem:
+            print(
+                f"warning: run options {options.name!r} from {ref} ({origin}) left out: {problem}",
+                file=sys.stderr,
+            )
+            continue
+        group = r.add_argument_group(options.title)
+        options.add_arguments(group)
+        dests[options.name] = [action.dest for action in group._group_actions]  # argparse's own list
+        added.append(options)
+    r.set_defaults(run_options=dests)
+
+
+def _tried(options: RunOptions, added: list[RunOptions]) -> str | None:
+    """Why ``options`` cannot join ``run`` after the groups ``added``, or None if it can."""
+    scratch = argparse.ArgumentParser()
+    _run_arguments(scratch)
+    for other in added:
+        other.add_arguments(scratch.add_argument_group(other.title))
+    try:
+        options.add_arguments(scratch.add_argument_group(options.title))
+    except Exception as exc:  # an option `run` has already, or the plugin's own bug
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
+def _parser() -> argparse.ArgumentParser:
+    plugin_commands = _plugin_commands()
+    p = argparse.ArgumentParser(
+        prog="microalign",
+        description="Vision-guided microassembly: run, check and replay YAML recipes.",
+    )
+    p.add_argument(
+        "-p",
+        "--plugin",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="load a plugin module by name (repeatable)",
+    )
+    p.add_argument("-V", "--version", action=_Version, help="print the version and exit")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    r = sub.add_parser("run", help="run a recipe", description="Run a recipe and record it.")
+    _run_arguments(r)
+    _run_options(r)
 
     v = sub.add_parser("validate", help="check recipes without opening any device")
     v.add_argument("recipes", type=Path, nargs="+", help="recipe files, or names of shipped recipes")

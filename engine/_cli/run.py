@@ -61,7 +61,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from microalign.engine._cli.console import Console, print_result
     from microalign.engine._core.errors import MicroalignError
-    from microalign.engine._core.events import RecordingOptions
+    from microalign.engine._core.events import RecordOptions
     from microalign.engine._core.observers import Observers
     from microalign.engine._recipe.load import load_recipe
     from microalign.engine._recipe.shipped import resolve_recipe
@@ -101,16 +101,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not args.json:
         console = Console()
         plugins.pm.register(console, name="microalign.console")
-    recording = RecordingOptions(
-        not args.no_rrd, args.viewer, args.connect, args.image_codec, not args.no_frames, args.share
-    )
+    options = {
+        group: {dest: getattr(args, dest) for dest in dests} for group, dests in args.run_options.items()
+    }
     runner = Runner(
         compiled,
         Observers(plugins.pm),
         dry_run=dry_run,
         emulate=args.emulate,
         logs_dir=logs,
-        recording=recording,
+        record=RecordOptions(frames=not args.no_frames, shared=args.share),
+        options=options,
         recipe_dir=recipe_dir,
         resume=resume,
         limits=report.limits if report is not None else {},

@@ -9,7 +9,7 @@ from typing import Any, Literal
 
 __all__ = [
     "ControlEvent",
-    "RecordingOptions",
+    "RecordOptions",
     "RepairedFile",
     "RunInfo",
     "RunStatus",
@@ -23,17 +23,10 @@ RunStatus = Literal["running", "succeeded", "failed", "aborted"]
 
 
 @dataclass(frozen=True)
-class RecordingOptions:
-    """How the Rerun recorder records a run."""
+class RecordOptions:
+    """What a run's record holds besides its events and summary, and who may read it. (What a
+    plugin writes, ``run.rrd`` for one, is the plugin's own option: ``RunInfo.options``.)"""
 
-    enabled: bool = True
-    """Write ``run.rrd`` at all (benchmarks turn it off)."""
-    viewer: bool = False
-    """Also spawn a live viewer."""
-    connect_url: str | None = None
-    """Also stream to a running viewer at this gRPC URL."""
-    image_codec: Literal["lossless", "jpeg"] = "lossless"
-    """Images lossless (default) or JPEG-compressed to save space."""
     frames: bool = True
     """Keep every grabbed frame, lossless, with the devices' state, in ``frames/``."""
     shared: bool = False
@@ -50,7 +43,13 @@ class RunInfo:
     run_dir: Path
     dry_run: bool
     started_wall: float
-    recording: RecordingOptions = field(default_factory=RecordingOptions)
+    record: RecordOptions = field(default_factory=RecordOptions)
+    options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """The plugins' own options, by group name (``microalign run``'s option groups, see
+    :class:`~microalign.engine.RunOptions`): each a dict from option to value. A group is absent
+    when the run's caller gave none of it: its plugin then uses its defaults."""
+    scratch: bool = False
+    """A throw-away run (the pre-flight's dry run): plugins keep no files of their own."""
     cameras: tuple[str, ...] = ()
     """Names of the recipe's camera devices (for the recorder's layout)."""
     emulated: bool = False

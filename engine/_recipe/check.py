@@ -11,7 +11,9 @@ errors. The result, a :class:`Compiled` recipe, is what the runner runs.
 from __future__ import annotations
 
 import difflib
+import errno
 import functools
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -330,6 +332,18 @@ class _Checker:
         resolved = expr.substitute(tree, path, fill)
         return (resolved if isinstance(resolved, dict) else {}), bad
 
+    def vars_only(self, value: Any) -> Any:
+        """The value of a template that uses ``${vars.*}`` only (None for any other, or for one
+        that cannot be evaluated: its own error is reported where it is checked)."""
+        if not isinstance(value, expr.Template):
+            return None
+        if any(r.path[0] != "vars" for node, _ in value.nodes() for r in expr.refs(node)):
+            return None
+        try:
+            return expr.render(value, lambda r: _walk(self.vars[str(r.path[1])], r.path[2:]))
+        except (expr.ExprError, KeyError, IndexError, TypeError, ValueError, OverflowError):
+            return None
+
     def check_device_ref(
         self, target: str, kind: type, path: Path_, specs: dict[str, DeviceSpec], mode: Mode, who: str
     ) -> None:
@@ -428,7 +442,9 @@ class _Checker:
         )
         for fname, ref in device_refs(kind.params):
             target = item.with_.get(fname, kind.params.model_fields[fname].default)
-            if not isinstance(target, str) or (*base, fname) in dynamic:
+            if (*base, fname) in dynamic:  # "${vars.cam}" is known now; a step's output only at run time
+                target = self.vars_only(tree.get(fname) if isinstance(tree, dict) else None)
+            if not isinstance(target, str):
                 continue
             spec = specs.get(target)
             modes = ["real"] if spec is not None and spec.use is not None else []
@@ -578,8 +594,9 @@ def check(src: Located, registry: Registry, recipe_dir: Path) -> Compiled:
         try:
             calibration = (recipe_dir / recipe.calibration).resolve()
             found, special = calibration.is_file(), calibration.exists() and not calibration.is_file()
-        except (OSError, ValueError) as exc:  # a NUL in the name, a name too long for the OS
-            c.err(("calibration",), f"calibration file {recipe.calibration!r} cannot be looked for: {exc}")
+        except (OSError, ValueError, RuntimeError) as exc:  # a NUL, a name too long, a symlink loop
+            why = f"{os.strerror(errno.ELOOP)} ({exc})" if isinstance(exc, RuntimeError) else str(exc)
+            c.err(("calibration",), f"calibration file {recipe.calibration!r} cannot be looked for: {why}")
             calibration, found, special = None, True, False
         if special:
             c.err(

@@ -149,7 +149,15 @@ def find_calibration(text: str) -> Path:
             return shipped_calibration(text)
         except NotShipped as exc:
             raise MicroalignError(str(exc)) from None
-    path = Path(text).resolve()
-    if not path.is_file():
+    try:
+        path = Path(text).resolve()
+        found, there = path.is_file(), path.exists()
+    except (OSError, ValueError, RuntimeError) as exc:  # a NUL, a name too long, a symlink loop
+        raise MicroalignError(f"calibration file {text} cannot be looked for: {exc}") from None
+    if there and not found:
+        raise MicroalignError(
+            f"calibration file {text} is not a regular file (a directory, a FIFO or a device)"
+        )
+    if not found:
         raise MicroalignError(f"calibration file {text} not found")
     return path

@@ -408,21 +408,26 @@ _KINDS = {
 }
 
 
+def _regular(path: str | Path, mode: int) -> None:
+    if stat.S_ISDIR(mode):
+        raise IsADirectoryError(errno.EISDIR, "is a directory", str(path))
+    if not stat.S_ISREG(mode):
+        raise FileRefused(f"is {_KINDS.get(stat.S_IFMT(mode), 'a special file')}, not a regular file")
+
+
 def read_limited(path: str | Path, limit: int) -> bytes:
     """The bytes of the regular file ``path``, at most ``limit`` of them.
 
-    Opened without blocking and checked before it is read: a FIFO, a device or a socket is
-    :class:`FileRefused` (reading ``/dev/zero`` never ends, a FIFO waits for a writer), and so is
-    a file with more than ``limit`` bytes (read up to ``limit + 1``, whatever its size says: a
-    file in ``/proc`` says 0). OSError for a file that cannot be opened."""
+    Looked at before it is opened, and opened without blocking and looked at again before it is
+    read: a FIFO, a device or a socket is :class:`FileRefused` (reading ``/dev/zero`` never ends,
+    a FIFO waits for a writer, a socket cannot be opened, opening a serial port moves its lines),
+    and so is a file with more than ``limit`` bytes (read up to ``limit + 1``, whatever its size
+    says: a file in ``/proc`` says 0). OSError for a file that cannot be opened."""
+    _regular(path, os.stat(path).st_mode)
     fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     try:
         st = os.fstat(fd)
-        mode = st.st_mode
-        if stat.S_ISDIR(mode):
-            raise IsADirectoryError(errno.EISDIR, "is a directory", str(path))
-        if not stat.S_ISREG(mode):
-            raise FileRefused(f"is {_KINDS.get(stat.S_IFMT(mode), 'a special file')}, not a regular file")
+        _regular(path, st.st_mode)  # replaced since it was looked at
         with os.fdopen(fd, "rb", closefd=False) as f:
             data = f.read(limit + 1)
     finally:

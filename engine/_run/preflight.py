@@ -23,7 +23,7 @@ from typing import Any
 
 from microalign.engine._core.clock import RealClock
 from microalign.engine._core.context import DeviceContext
-from microalign.engine._core.events import RecordingOptions
+from microalign.engine._core.events import RecordOptions
 from microalign.engine._core.kinds import moving_kind_of_type
 from microalign.engine._core.manager import Plugins
 from microalign.engine._core.observers import Observers
@@ -99,7 +99,8 @@ def preflight(
             Observers(plugins.pm, on_error=lambda msg: None),
             dry_run=True,
             logs_dir=Path(tmp),
-            recording=RecordingOptions(enabled=False, frames=False),
+            record=RecordOptions(frames=False),
+            scratch=True,
             recipe_dir=recipe_dir,
             limits=limits,
         )

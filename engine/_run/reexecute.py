@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 from microalign.engine._core.errors import MicroalignError, Problem, RecipeError
-from microalign.engine._core.events import RecordingOptions
 from microalign.engine._core.manager import Plugins
 from microalign.engine._core.observers import Observers
 from microalign.engine._recipe import shipped
@@ -292,7 +291,7 @@ def reexecute(
     recipe: Path | None = None,
     sets: Iterable[str] = (),
     logs_dir: Path | None = None,
-    recording: RecordingOptions | None = None,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
     observers: Observers | None = None,
 ) -> Reexecution:
     """Run ``recipe`` (default: the run's own) on the frames of ``run_dir`` (a run record or a
@@ -326,7 +325,7 @@ def reexecute(
         dry_run=False,
         logs_dir=logs_dir
         or (run_dir.parent if old is not None else Path(os.environ.get("MICROALIGN_LOGS", "logs"))),
-        recording=recording or RecordingOptions(),
+        options=options,
         recipe_dir=recipe_dir,
         control=RunControl(assume_yes=True, yes_by="replay"),  # nothing moves: confirm says yes
     )

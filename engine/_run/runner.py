@@ -36,7 +36,7 @@ from microalign.engine._core.errors import (
     RunAborted,
     write_failure,
 )
-from microalign.engine._core.events import RecordingOptions, RunInfo, RunStatus, StepInfo, StepResult
+from microalign.engine._core.events import RecordOptions, RunInfo, RunStatus, StepInfo, StepResult
 from microalign.engine._core.observers import Observers
 from microalign.engine._recipe import expr
 from microalign.engine._recipe.compiled import Compiled, CompiledRepeat, CompiledStep
@@ -99,7 +99,9 @@ class Runner:
         dry_run: bool,
         logs_dir: Path,
         clock: Clock | None = None,
-        recording: RecordingOptions | None = None,
+        record: RecordOptions | None = None,
+        options: Mapping[str, Mapping[str, Any]] | None = None,
+        scratch: bool = False,
         recipe_dir: Path | None = None,
         emulate: bool = False,
         resume: Resume | None = None,
@@ -117,7 +119,11 @@ class Runner:
         self.control = control or RunControl()
         """Pause, resume, abort and the operator's answers (the CLI's: Ctrl-C pauses)."""
         self.control.clock = self.clock  # one clock for the run: pauses, delays and deadlines
-        self.recording = recording or RecordingOptions()
+        self.record = record or RecordOptions()
+        self.options = dict(options or {})
+        """The plugins' own options, by group (``RunInfo.options``)."""
+        self.scratch = scratch
+        """A throw-away run, the pre-flight's (``RunInfo.scratch``)."""
         self.recipe_dir = recipe_dir or Path.cwd()
         self.resume = resume
         self.limits = dict(limits or {})
@@ -179,7 +185,7 @@ class Runner:
             run_id, run_dir = resume.run_id, resume.run_dir
         else:
             try:
-                run_id, run_dir = new_run_dir(self.logs_dir, name, self.clock.wall(), self.recording.shared)
+                run_id, run_dir = new_run_dir(self.logs_dir, name, self.clock.wall(), self.record.shared)
             except OSError as exc:
                 raise MicroalignError(
                     f"cannot create a run folder under {self.logs_dir}: {exc.strerror or exc}"
@@ -188,7 +194,16 @@ class Runner:
         specs = self.compiled.devices["fake" if self.dry_run else "real"]
         cameras = tuple(n for n, d in specs.items() if d.kind.provides(Camera))
         info = RunInfo(
-            run_id, name, run_dir, self.dry_run, self.clock.wall(), self.recording, cameras, self.emulate
+            run_id,
+            name,
+            run_dir,
+            self.dry_run,
+            self.clock.wall(),
+            self.record,
+            self.options,
+            self.scratch,
+            cameras,
+            self.emulate,
         )
         items, resumed_from = self.compiled.steps, None
         if resume is not None:
@@ -281,7 +296,7 @@ class Runner:
             info,
             self.clock,
             self.recipe_dir,
-            keep_frames=self.recording.frames and self.obs.wants_frames,
+            keep_frames=self.record.frames and self.obs.wants_frames,
             devices=run.devices,
             state=run.state,
             supervisor=supervisor,
@@ -307,16 +322,20 @@ class Runner:
             run.server.close()
         if problems:
             record.event("warning", message="stopping devices: " + "; ".join(problems))
-        outputs: dict[str, Any] = {}
-        for name, value in self.compiled.outputs.items():
+
+        def output(template: expr.Template, path: tuple[Any, ...]) -> Any:
+            """One reference of an output (a whole output, or an item of a list or map of them)."""
             try:
-                outputs[name] = (
-                    state.evaluate(value, ("outputs", name)) if isinstance(value, expr.Template) else value
-                )
+                return state.evaluate(template, path)
             except RecipeError as exc:
-                outputs[name] = None
                 if status == "succeeded":
                     record.event("warning", message=str(exc))
+                return None
+
+        outputs = {
+            name: expr.substitute(value, ("outputs", name), output)
+            for name, value in self.compiled.outputs.items()
+        }
         truth_final = run.devices.truth()
         summary: dict[str, Any] = {
             "run_id": info.run_id,

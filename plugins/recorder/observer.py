@@ -16,17 +16,23 @@ v down, origin top-left); 3-D is the manipulator frame M (z up). Entities:
 Timelines: ``step`` (``StepInfo.seq``) and ``wall_time`` (the machine's clock at the event; the
 engine's may be fake; Rerun's ``log_time`` is off). Flushed after every step (a SIGKILL loses no
 finished step), closed at ``run_finished``. Live viewers are extra sinks: skipped when out of
-reach, ignored when they go away, with a warning in ``/log``. No hook raises: a value that
-cannot be drawn becomes a warning in ``/log``, other failures go to the logger.
+reach, ignored when they go away, with a warning in ``/log``. A value that cannot be drawn
+becomes a warning in ``/log``. The one failure a hook raises is the file's own
+(:class:`RecordingUnfinished`, an OSError naming ``run.rrd``): a flush of the file that fails or
+times out, or a close that does not finish within ``CLOSE_TIMEOUT_S`` (Rerun joins its file
+writer, which never returns while a write is stuck). The recording stops there, the process
+still ends, and the engine stops a run whose disk is full.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
 import os
 import socket
+import sys
 import threading
 import time
 import urllib.parse
@@ -38,6 +44,7 @@ from typing import TYPE_CHECKING, Any
 from microalign.engine import RECORDING
 from microalign.engine import values as v
 from microalign.engine.hookspecs import hookimpl
+from microalign.plugins.recorder.options import RecorderOptions
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -54,12 +61,51 @@ JPEG_QUALITY = 80  # 4-12x smaller than lossless on microscope frames (measured)
 FRUSTUM_SIZE = 1.5  # scene units; the 3-D view is scaled for unit vectors (see _camera_frame)
 VIEWER_PORT = 9876  # Rerun's default: a viewer already listening there is reused
 FLUSH_TIMEOUT_S = 10.0
+CLOSE_TIMEOUT_S = 10.0
+"""How long the end of a run waits for Rerun to write what is queued and the footer
+(milliseconds on a disk that is well)."""
+FAILED_CLOSE_TIMEOUT_S = 1.0
+"""How long closing waits once the file's flush failed: a writer that is stuck does not close
+either, and one that stopped closes at once."""
 PROBE_TIMEOUT_S = 0.5
+FULL_BELOW_BYTES = 16 << 20
+"""A file system with less room than this when Rerun's file writer fails is taken to be full:
+Rerun's error says only that its writer stopped (the write's own errno goes to its log), and
+the writes around the failure (frames, events) take or free a few frames' worth."""
+QUIET_RUST_LOG = (
+    "warn,re_log_encoding::rrd::file_sink=off,re_log_encoding::rrd::encoder=off,re_sdk::recording_stream=off"
+)
+"""Rerun's own logger, unless the user sets RUST_LOG: the Python SDK's default (``warn``) but for
+its coloured lines about a file it cannot write, which say what :class:`RecordingUnfinished`
+says, once, with the file's name."""
 
 _LEVELS = {"debug": "DEBUG", "info": "INFO", "warning": "WARN", "error": "ERROR"}
 _STATUS_LEVELS = {"ok": "INFO", "skipped": "INFO", "succeeded": "INFO", "aborted": "WARN"}
 
 _log = logging.getLogger(__name__)
+
+
+class RecordingUnfinished(OSError):
+    """The recording could not be finished: an OSError naming the file, ENOSPC when its disk is
+    full (:data:`FULL_BELOW_BYTES`), so that the engine counts it with the record's other files
+    that found no room. ``why``: what Rerun said."""
+
+    def __init__(self, path: Path, why: str) -> None:
+        try:
+            disk = os.statvfs(path.parent)
+            full = disk.f_bavail * disk.f_frsize < FULL_BELOW_BYTES
+        except OSError:
+            full = False
+        code = errno.ENOSPC if full else errno.EIO
+        super().__init__(code, os.strerror(code) if full else why, str(path))
+        self.why = why
+
+    def __str__(self) -> str:
+        full = "; the disk is full: free some space" if self.errno == errno.ENOSPC else ""
+        return (
+            f"the recording {self.filename} could not be finished ({self.why}{full}); "
+            "the rest of the record does not depend on it"
+        )
 
 
 @dataclass
@@ -69,6 +115,9 @@ class _Recording:
     rr: ModuleType
     rec: RecordingStream | None
     codec: str
+    path: Path
+    live: bool = False
+    """Whether it streams to a viewer too (else a failed flush is the file's)."""
     seq: int = 0
     flush_failures: int = 0
 
@@ -83,16 +132,6 @@ class _Recording:
     def text(self, seq: int, text: str, level: str = "INFO") -> None:
         self.at(seq).log("log", self.rr.TextLog(text, level=level), strict=True)
 
-    def flush(self, seq: int) -> None:
-        try:
-            self.at(seq).flush(timeout_sec=FLUSH_TIMEOUT_S)
-        except RuntimeError as exc:
-            # A viewer gone makes every flush raise (in 1 ms); the file is flushed all the same.
-            self.flush_failures += 1
-            if self.flush_failures == 1:
-                _log.warning("Rerun recorder: flush failed: %s", exc)
-                self.text(seq, f"recorder: live stream failed, the file goes on: {exc}", "WARN")
-
 
 _RUNS: dict[str, _Recording] = {}  # run_id -> stream; reads rely on dict.get being atomic
 _RUNS_LOCK = threading.Lock()
@@ -101,12 +140,16 @@ _RUNS_LOCK = threading.Lock()
 @hookimpl
 def microalign_run_started(run: RunInfo) -> None:
     """Open ``run.rrd`` (and any live viewer) when the run's recording is enabled."""
-    if not run.recording.enabled:
+    if run.scratch or not RecorderOptions.of(run).rrd:
         return
     try:
         state = _open(run)
-    except Exception:
-        _log.exception("Rerun recorder: cannot record run %s in %s", run.run_id, run.run_dir)
+    except Exception as exc:
+        _log.warning(
+            "Rerun recorder: the recording %s could not be started (%s); the run goes on without it",
+            run.run_dir / _rrd_name(run),
+            exc,
+        )
         return
     with _RUNS_LOCK:
         _RUNS[run.run_id] = state
@@ -139,7 +182,7 @@ def microalign_step_finished(run: RunInfo, step: StepInfo, result: StepResult) -
     line += f"\noutputs: {_json(result.outputs)}" if result.outputs else ""
     level = _STATUS_LEVELS.get(result.status, "ERROR")
     _guard(state, step.seq, lambda: state.text(step.seq, line, level))
-    _guard(state, step.seq, lambda: state.flush(step.seq))
+    _flush(run, state, step.seq)
 
 
 @hookimpl
@@ -151,7 +194,7 @@ def microalign_control_event(run: RunInfo, event: ControlEvent) -> None:
     seq = event.step.seq if event.step is not None else state.seq
     level = "WARN" if event.level == "warning" else "INFO"
     _guard(state, seq, lambda: state.text(seq, f"{event.event}: {event.message}", level))
-    _guard(state, seq, lambda: state.flush(seq))
+    _flush(run, state, seq)
 
 
 @hookimpl
@@ -164,7 +207,8 @@ def microalign_repair_record(run_dir: Path) -> RepairedFile | None:
 
 @hookimpl
 def microalign_run_finished(run: RunInfo, summary: Mapping[str, Any]) -> None:
-    """Write the run's final status to ``/log`` and close the file (footer written)."""
+    """Write the run's final status to ``/log`` and close the file (footer written), or raise
+    :class:`RecordingUnfinished` if that cannot be done in ``CLOSE_TIMEOUT_S``."""
     with _RUNS_LOCK:
         state = _RUNS.pop(run.run_id, None)
     if state is None:
@@ -173,9 +217,30 @@ def microalign_run_finished(run: RunInfo, summary: Mapping[str, Any]) -> None:
     line = f"run {run.run_id} {status}" + (f": {summary['error']}" if summary.get("error") else "")
     level = _STATUS_LEVELS.get(status, "ERROR")
     _guard(state, state.seq, lambda: state.text(state.seq, line, level))
-    _close(state)
+    if (why := _close(state)) is not None:
+        raise RecordingUnfinished(state.path, why)
     if run.part:
         _merge(run)
+
+
+def _flush(run: RunInfo, state: _Recording, seq: int) -> None:
+    """Flush every sink, at most ``FLUSH_TIMEOUT_S``. A live viewer gone makes every flush raise
+    (in 1 ms) and the file goes on; with the file the only sink, the failure is the file's: the
+    recording stops here (logging on into a writer that is stuck only queues, then blocks) and
+    :class:`RecordingUnfinished` says so."""
+    try:
+        state.at(seq).flush(timeout_sec=FLUSH_TIMEOUT_S)
+    except RuntimeError as exc:
+        if not state.live:
+            with _RUNS_LOCK:
+                _RUNS.pop(run.run_id, None)
+            _close(state, failed=True)
+            raise RecordingUnfinished(state.path, f"Rerun's file writer failed: {exc}") from None
+        state.flush_failures += 1
+        if state.flush_failures == 1:
+            note = f"recorder: live stream failed, the file goes on: {exc}"
+            _log.warning("Rerun recorder: flush failed: %s", exc)
+            _guard(state, seq, lambda: state.text(seq, note, "WARN"))
 
 
 def _rrd_name(run: RunInfo) -> str:
@@ -187,7 +252,6 @@ def _merge(run: RunInfo) -> None:
     """Merge a resumed part's recording into ``run.rrd`` with Rerun's own ``rerun rrd merge``
     (one recording id: the viewer shows one run); on failure both files stay as they are."""
     import subprocess
-    import sys
 
     whole, part = run.run_dir / RRD_NAME, run.run_dir / _rrd_name(run)
     if not part.is_file():
@@ -212,20 +276,24 @@ def _merge(run: RunInfo) -> None:
 
 
 def _open(run: RunInfo) -> _Recording:
-    import rerun as rr
-
+    rr = _import_rerun()
     run.run_dir.mkdir(parents=True, exist_ok=True)
+    path = run.run_dir / _rrd_name(run)
     state = _Recording(
-        rr, rr.RecordingStream("microalign", recording_id=run.run_id), run.recording.image_codec
+        rr,
+        rr.RecordingStream("microalign", recording_id=run.run_id),
+        RecorderOptions.of(run).image_codec,
+        path,
     )
     try:
         rec = state.at(0)
         rec.set_log_time_enabled(False)
         notes: list[str] = []
-        sinks: list[Any] = [rr.FileSink(run.run_dir / _rrd_name(run))]
-        sinks += [rr.GrpcSink(url) for url in _live_urls(run, rr, notes)]
+        urls = _live_urls(run, rr, notes)
+        state.live = bool(urls)
         blueprint = _Blueprint(run)
         try:
+            sinks = [rr.FileSink(path), *(rr.GrpcSink(url) for url in urls)]
             rec.set_sinks(*sinks, default_blueprint=blueprint)  # type: ignore[arg-type]  # see _Blueprint
         finally:
             blueprint.release()
@@ -243,24 +311,67 @@ def _open(run: RunInfo) -> _Recording:
     return state
 
 
-def _close(state: _Recording) -> None:
-    """Flush, write the footer, and free the stream's native threads (a soak runs hundreds)."""
+def _import_rerun() -> ModuleType:
+    """``import rerun``, its logger set up (once, at import) with :data:`QUIET_RUST_LOG` unless
+    the user has set RUST_LOG; the environment is left as it was."""
+    if "rerun_bindings" not in sys.modules and "RUST_LOG" not in os.environ:
+        os.environ["RUST_LOG"] = QUIET_RUST_LOG
+        try:
+            import rerun
+        finally:
+            del os.environ["RUST_LOG"]
+    import rerun
+
+    return rerun
+
+
+def _close(state: _Recording, failed: bool = False) -> str | None:
+    """Flush (the file's first, to hear of its failure, unless it ``failed`` already), write the
+    footer and free the stream's native threads (a soak runs hundreds); why the file could not be
+    finished, or None. Done on a daemon thread waited for at most ``CLOSE_TIMEOUT_S``
+    (``FAILED_CLOSE_TIMEOUT_S``): Rerun joins its file writer, which never returns while a write
+    is stuck, and nothing may keep the process from ending."""
     if state.rec is None:
-        return
-    rec, state.rec = state.rec, None
+        return None
+    problems: list[str] = []
+    closer = threading.Thread(
+        target=_finish,
+        args=(state.rr, [state.rec], not (failed or state.live), problems),
+        name=f"closing {state.path.name}",
+        daemon=True,
+    )
+    state.rec = None  # the closer's list holds the last reference
+    closer.start()
+    wait_s = FAILED_CLOSE_TIMEOUT_S if failed else CLOSE_TIMEOUT_S
+    closer.join(wait_s)
+    if closer.is_alive():
+        state.rr.unregister_shutdown()  # Rerun's exit handler would wait on the same writer
+        return f"Rerun's file writer did not finish within {wait_s:g} s"
+    return problems[0] if problems else None
+
+
+def _finish(rr: ModuleType, streams: list[RecordingStream], check: bool, problems: list[str]) -> None:
+    rec = streams.pop()
+    try:
+        if check:  # a file that failed says so here; disconnect() only logs it
+            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+    except Exception as exc:
+        problems.append(f"Rerun's file writer failed: {exc}")
+    # Always, and explicitly: it lets go of the GIL while it waits for the writer; the stream's
+    # __del__, which would do it otherwise, was seen to hold it (the whole process stuck).
     try:
         rec.disconnect()  # flushes what is queued, then writes the file's footer
-    except Exception:
-        _log.exception("Rerun recorder: closing the recording failed")
+    except Exception as exc:
+        problems.append(f"Rerun could not close it: {exc}")
     del rec
     # Without this every dropped stream keeps two native threads and about 2.5 MB.
-    state.rr.bindings.flush_and_cleanup_orphaned_recordings()
+    rr.bindings.flush_and_cleanup_orphaned_recordings()
 
 
 def _live_urls(run: RunInfo, rr: ModuleType, notes: list[str]) -> list[str]:
     """gRPC URLs to stream to besides the file; problems are added to ``notes``."""
     urls: list[str] = []
-    if run.recording.viewer:
+    if RecorderOptions.of(run).viewer:
         if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             # Without a display, spawning gives up after ~11 s and every flush then fails.
             notes.append("no display for a live viewer; see the run with `microalign replay --web`")
@@ -272,7 +383,7 @@ def _live_urls(run: RunInfo, rr: ModuleType, notes: list[str]) -> list[str]:
                 urls.append(f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy")
             except Exception as exc:
                 notes.append(f"could not spawn a viewer: {exc}")
-    url = run.recording.connect_url
+    url = RecorderOptions.of(run).connect
     if url and url not in urls:
         # Probed first: a sink whose server is down blocks set_sinks 5 s, then each flush 1 s.
         parts = urllib.parse.urlsplit(url)

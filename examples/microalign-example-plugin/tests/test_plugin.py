@@ -49,6 +49,22 @@ def test_the_recipe_is_sharper_in_focus(plugins: Plugins, tmp_path: Path) -> Non
     assert out["light_pct"] == pytest.approx(75, abs=100 / 255)
 
 
+def test_sharpness_csv_tables_each_sharpness_step(plugins: Plugins, tmp_path: Path) -> None:
+    """``run --sharpness-csv`` is ``options={"example": {"sharpness_csv": True}}`` from Python."""
+    asked = {"example": {"sharpness_csv": True}}
+    result = run_recipe(RECIPE, plugins=plugins, logs_dir=tmp_path / "logs", options=asked)
+    assert result.status == "succeeded", result.summary["error"]
+    header, *rows = (result.run_dir / "sharpness.csv").read_text().splitlines()
+    assert header == "step,tenengrad,normalized_variance,mean_grey,light_pct"
+    steps = result.summary["steps"]
+    assert [row.split(",")[0] for row in rows] == ["blurred", "sharp"]
+    for row in rows:
+        name, *cells = row.split(",")
+        assert [float(c) for c in cells] == [steps[name][c] for c in header.split(",")[1:]]
+    plain = run_recipe(RECIPE, plugins=plugins, logs_dir=tmp_path / "logs")
+    assert not (plain.run_dir / "sharpness.csv").exists()
+
+
 def test_the_ring_light_reads_back_its_dac_step() -> None:
     light = RingLight(
         LightParams(levels=5, max_intensity_pct=80), DeviceContext("ring", {}, FakeClock(), Path())
