@@ -22,7 +22,7 @@ from support import ROOT, Cli, run_cli
 from microalign.engine._recipe.source import MAX_BYTES, MAX_EXPANDED_BYTES
 
 BROKEN = ROOT / "tests" / "fixtures" / "broken"
-FILES = sorted(BROKEN.glob("*.yaml"))
+FILES = sorted(BROKEN.glob("*.yaml"), key=lambda p: (int(p.name.split("-", 1)[0]), p.name))
 
 VALID = """\
 name: demo
@@ -162,7 +162,7 @@ def _expected(case: Case, fill: dict[str, str]) -> list[str]:
 def test_corpus_is_well_formed():
     assert len(FILES) >= 30
     for path in FILES:
-        assert re.fullmatch(r"\d\d-[a-z0-9-]+\.yaml", path.name), path.name
+        assert re.fullmatch(r"\d{2,3}-[a-z0-9-]+\.yaml", path.name), path.name
         expected = expectations(path)
         assert expected, f"{path.name} has no '# expect:' line"
         for line in expected:

@@ -23,7 +23,7 @@ from pydantic import BaseModel, ValidationError
 from microalign.engine._core.errors import Diagnostics
 from microalign.engine._core.kinds import moving_kind_of_type
 from microalign.engine._core.registry import DeviceType, Registry, device_refs
-from microalign.engine._recipe import expr, shipped
+from microalign.engine._recipe import expr, shipped, standin
 from microalign.engine._recipe.compiled import (
     Compiled,
     CompiledDevice,
@@ -32,7 +32,13 @@ from microalign.engine._recipe.compiled import (
     CompiledWatch,
     Mode,
 )
-from microalign.engine._recipe.located import model_keys, report_validation, validate_strict
+from microalign.engine._recipe.located import (
+    data_path,
+    model_keys,
+    report_errors,
+    report_validation,
+    validate_strict,
+)
 from microalign.engine._recipe.model import DeviceSpec, Recipe, RepeatItem, Step, Watch
 from microalign.engine._recipe.salvage import Item, Placeholder, fields_of, model_at, salvage
 from microalign.engine._recipe.source import Located, Path_
@@ -46,6 +52,8 @@ REPEAT_OUTPUTS = SchemaNode(
     {"type": "object", "properties": {"iterations": {"type": "integer"}, "converged": {"type": "boolean"}}}
 )
 UNKNOWN = SchemaNode({})
+_UNKNOWN: Any = object()
+"""A template's value that is not known before the run."""
 
 
 def _top_level_fields(model: type[BaseModel]) -> Callable[[Path_], list[str] | None]:
@@ -186,8 +194,7 @@ class _Checker:
                 raise expr.ExprError(f"{walked} has no element {part!r}", ref.offset)
             node = nxt
             walked += f"[{part}]" if isinstance(part, int) else f".{part}"
-        kinds = node.kinds()
-        return next(iter(kinds)) if len(kinds) == 1 else "any"
+        return node.type()
 
     def check_templates(
         self,
@@ -195,16 +202,19 @@ class _Checker:
         scope: dict[str, SchemaNode] | None,
         here: str | None,
         expected_at: Callable[[Path_], SchemaNode | None] | None = None,
-    ) -> None:
+    ) -> dict[Path_, expr.Type]:
+        """Report every template's problems; return the type each one without a problem gives."""
+        kinds: dict[Path_, expr.Type] = {}
         for path, t in templates:
             offset = 0
             try:
+                kind: expr.Type = "string"
                 for node, offset in t.nodes():
                     kind = expr.infer(node, lambda r: self.ref_type(r, scope, here))
                     expected = expected_at(path) if expected_at is not None else None
                     if expected is None:
                         continue
-                    if t.whole is not None and not fits(kind, expected.kinds()):
+                    if t.whole is not None and not expected.admits(kind):
                         raise expr.ExprError(
                             f"gives {kind}, but {path[-1]!r} expects {expected.describe()}", 0
                         )
@@ -215,8 +225,10 @@ class _Checker:
                             f"{expected.describe()}; write the value as one ${{...}}",
                             0,
                         )
+                kinds[path] = kind if t.whole is not None else "string"
             except expr.ExprError as exc:
                 self.err(path, exc.message, offset=offset + exc.offset)
+        return kinds
 
     def condition(
         self, value: Any, path: Path_, scope: dict[str, SchemaNode], here: str | None
@@ -335,14 +347,21 @@ class _Checker:
     def vars_only(self, value: Any) -> Any:
         """The value of a template that uses ``${vars.*}`` only (None for any other, or for one
         that cannot be evaluated: its own error is reported where it is checked)."""
+        known = self.known_value(value)
+        return None if known is _UNKNOWN else known
+
+    def known_value(self, value: Any) -> Any:
+        """The value of a template that uses ``${vars.*}`` only, known before anything runs
+        (``--set`` is applied before the check); ``_UNKNOWN`` for any other, or for one that
+        cannot be evaluated."""
         if not isinstance(value, expr.Template):
-            return None
+            return _UNKNOWN
         if any(r.path[0] != "vars" for node, _ in value.nodes() for r in expr.refs(node)):
-            return None
+            return _UNKNOWN
         try:
             return expr.render(value, lambda r: _walk(self.vars[str(r.path[1])], r.path[2:]))
         except (expr.ExprError, KeyError, IndexError, TypeError, ValueError, OverflowError):
-            return None
+            return _UNKNOWN
 
     def check_device_ref(
         self, target: str, kind: type, path: Path_, specs: dict[str, DeviceSpec], mode: Mode, who: str
@@ -431,15 +450,26 @@ class _Checker:
                 node = node.child(part) if node is not None else None
             return node
 
-        self.check_templates(templates, scope, item.id, expected_at)
+        kinds = self.check_templates(templates, scope, item.id, expected_at)
         dynamic = {tp for tp, _ in templates} | {b for b in self.broken if b[: len(base)] == base}
+        values = {tp: v for tp, t in templates if tp in kinds and (v := self.known_value(t)) is not _UNKNOWN}
+        later = {tp: (expected_at(tp), kinds[tp]) for tp, _ in templates if tp in kinds and tp not in values}
+
+        def value_at(_t: expr.Template, tp: Path_) -> Any:
+            # a ${vars.*} template has its value now; another is validated as written (its
+            # field's errors are skipped: the reference checks said what is wrong with it)
+            return values[tp] if tp in values else _walk(item.with_, tp[len(base) :])
+
+        data = expr.substitute(tree, base, value_at)
+        what = f"step {item.id!r} ({item.use})"
+        before = len(self.diag.problems)
         model = self.validate(
-            kind.params,
-            tree if not templates else item.with_,  # without templates, with $${ unescaped
-            base,
-            what=f"step {item.id!r} ({item.use})",
-            skip=_skip_within(base, dynamic),
+            kind.params, data, base, what=what, skip=_skip_within(base, dynamic - set(values))
         )
+        # the params' own rules (one of to, by or along) cannot run on ${...} strings: run them with
+        # stand-ins for the step outputs, unless something here is already reported
+        if model is None and later and len(self.diag.problems) == before and dynamic <= {*values, *later}:
+            self.combinations(kind.params, tree, data, base, values, later, what)
         for fname, ref in device_refs(kind.params):
             target = item.with_.get(fname, kind.params.model_fields[fname].default)
             if (*base, fname) in dynamic:  # "${vars.cam}" is known now; a step's output only at run time
@@ -454,6 +484,24 @@ class _Checker:
                 self.check_device_ref(target, ref.kind, (*base, fname), specs, mode, f"step {item.id!r}")
         static = model if model is not None and not dynamic else None
         return CompiledStep(item.id, kind, tree, static, when, item.timeout_s, p, item.retry, item.on_error)
+
+    def combinations(
+        self,
+        model: type[BaseModel],
+        tree: Any,
+        data: Any,
+        base: Path_,
+        known: dict[Path_, Any],
+        unknown: dict[Path_, tuple[SchemaNode | None, expr.Type]],
+        what: str,
+    ) -> None:
+        """Report what the params model's validators refuse with every reference to a step output
+        standing in for a value of its type (see :mod:`standin`), shown as the recipe writes it."""
+        errors = standin.combination_errors(model, tree, base, lambda _t, tp: known[tp], unknown)
+        for err in errors:
+            path, _ = data_path(data, tuple(err["loc"]))
+            err["input"] = _walk(data, path)
+        report_errors(errors, data, base, self.src, self.diag, what=what, fields_at=_top_level_fields(model))
 
     # ---------------------------------------------------------------- watch
     def watch(self, entries: list[Watch], specs: dict[str, DeviceSpec]) -> tuple[CompiledWatch, ...]:

@@ -1,8 +1,10 @@
 """The ``${...}`` reference and expression language of recipes.
 
-A small tokenizer and recursive-descent parser; evaluation walks the tree. There is no eval, no
-attribute access on Python objects and no calls: a reference is a dotted path looked up by the
-caller (``vars.seed``, ``fit_l.center_uv[0]``), the rest is arithmetic, comparison and logic::
+A small tokenizer and recursive-descent parser; evaluation walks the tree. There is no eval and
+no attribute access on Python objects: a reference is a dotted path looked up by the caller
+(``vars.seed``, ``fit_l.center_uv[0]``), a call names one of a whitelist of functions
+(:data:`~microalign.engine._recipe.vector.FUNCTIONS`), the rest is arithmetic, comparison and
+logic::
 
     expr    := or
     or      := and ("or" and)*
@@ -12,12 +14,16 @@ caller (``vars.seed``, ``fit_l.center_uv[0]``), the rest is arithmetic, comparis
     sum     := term (("+" | "-") term)*
     term    := unary (("*" | "/" | "%") unary)*
     unary   := "-" unary | "+" unary | atom
-    atom    := NUMBER | STRING | "true" | "false" | "null" | ref | "(" expr ")"
+    atom    := NUMBER | STRING | "true" | "false" | "null" | call | ref | list | "(" expr ")"
+    call    := FUNCTION "(" (expr ("," expr)*)? ")"
+    list    := "[" (expr ("," expr)*)? "]"
     ref     := NAME ("." NAME | "[" INTEGER "]")*
 
-In a recipe value, a string that is exactly ``${expr}`` takes the expression's value and type; a
-string with text around ``${...}`` is a template and gives a string; ``$${`` writes a literal
-``${``. Types are checked statically (:func:`infer`) before anything runs.
+``+ - * /`` work element-wise on lists of numbers of equal length, and between such a list and
+a number (either side); unary ``-`` negates each element. In a recipe value, a string that is
+exactly ``${expr}`` takes the expression's value and type; a string with text around ``${...}``
+is a template and gives a string; ``$${`` writes a literal ``${``. Types are checked statically
+(:func:`infer`) before anything runs.
 """
 
 from __future__ import annotations
@@ -26,13 +32,17 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
+
+from microalign.engine._recipe.vector import FUNCTIONS, FunctionError, Type, Vector, unknown_function
 
 __all__ = [
     "ExprError",
     "Node",
     "Ref",
     "Template",
+    "Type",
+    "Vector",
     "evaluate",
     "infer",
     "parse",
@@ -41,8 +51,6 @@ __all__ = [
     "render",
     "substitute",
 ]
-
-Type = Literal["number", "integer", "boolean", "string", "array", "object", "null", "any"]
 
 
 class ExprError(Exception):
@@ -61,7 +69,7 @@ _TOKEN = re.compile(
       | (?P<num>(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?)
       | (?P<str>"(?:[^"\\]|\\.)*"|'(?:[^'\\]|\\.)*')
       | (?P<name>[A-Za-z_][A-Za-z0-9_]*)
-      | (?P<op>==|!=|<=|>=|[-+*/%<>().\[\]])
+      | (?P<op>==|!=|<=|>=|[-+*/%<>().,\[\]])
     """,
     re.VERBOSE | re.ASCII,  # digits and spaces are ASCII ones: int("١٢") would take Arabic-Indic digits
 )
@@ -87,7 +95,7 @@ def _tokenize(src: str) -> list[_Tok]:
         m = _TOKEN.match(src, pos)
         if m is None:
             bad = src[pos]
-            hint = " (calls and attribute access are not part of the language)" if bad in ",{}@" else ""
+            hint = " (attribute access is not part of the language)" if bad in "{}@" else ""
             raise ExprError(f"unexpected character {bad!r}{hint}", pos)
         kind = m.lastgroup or ""
         if kind != "ws":
@@ -136,7 +144,24 @@ class Binary:
     offset: int
 
 
-Node = Const | Ref | Unary | Binary
+@dataclass(frozen=True)
+class Call:
+    """A call of a function of :data:`~microalign.engine._recipe.vector.FUNCTIONS`."""
+
+    name: str
+    args: tuple[Node, ...]
+    offset: int
+
+
+@dataclass(frozen=True)
+class Array:
+    """A list written in the expression, ``[1, 0, vars.z]``."""
+
+    items: tuple[Node, ...]
+    offset: int
+
+
+Node = Const | Ref | Unary | Binary | Call | Array
 
 
 MAX_NESTING = 40
@@ -271,6 +296,8 @@ class _Parser:
                 return Const({"true": True, "false": False, "null": None}[t.text], t.offset)
             if t.text in _KEYWORDS:
                 raise ExprError(f"expected a value, found {t.text!r}", t.offset)
+            if self.toks[self.i + 1].text == "(" and self.toks[self.i + 1].kind == "op":
+                return self.call()
             return self.ref()
         if self.at("("):
             self.nest(self.take().offset)
@@ -278,8 +305,43 @@ class _Parser:
             self.expect(")")
             self.depth -= 1
             return node
+        if self.at("["):
+            self.nest(self.take().offset)
+            items = self.items("]")
+            self.depth -= 1
+            return Array(items, t.offset)
         found = t.text or "end of expression"
         raise ExprError(f"expected a value, found {found!r}", t.offset)
+
+    def items(self, close: str) -> tuple[Node, ...]:
+        """Comma-separated expressions up to ``close`` (taken), each comma an operator."""
+        out: list[Node] = []
+        while not self.at(close):
+            if out:
+                self.operator(self.expect(",").offset)
+            out.append(self.or_())
+        self.take()
+        return tuple(out)
+
+    def call(self) -> Call:
+        name = self.take()
+        fn = FUNCTIONS.get(name.text)
+        if fn is None:
+            raise ExprError(unknown_function(name.text), name.offset)
+        self.operator(name.offset)
+        self.nest(self.take().offset)
+        args = self.items(")")
+        self.depth -= 1
+        least, most = fn.arity
+        if not least <= len(args) <= (len(args) if most is None else most):
+            want = (
+                f"{least} or more" if most is None else str(least) if least == most else f"{least} to {most}"
+            )
+            raise ExprError(
+                f"{name.text} takes {want} argument{'' if want == '1' else 's'}, not {len(args)}: {fn.usage}",
+                name.offset,
+            )
+        return Call(name.text, args, name.offset)
 
     def ref(self) -> Ref:
         first = self.take()
@@ -301,7 +363,11 @@ class _Parser:
                 path.append(-int(t.text) if neg else int(t.text))
                 self.expect("]")
             elif self.at("("):
-                raise ExprError("calls are not part of the expression language", self.tok.offset)
+                raise ExprError(
+                    f"{Ref(tuple(path), first.offset).text!r} is a reference, not a function; "
+                    f"the functions are {', '.join(FUNCTIONS)}",
+                    self.tok.offset,
+                )
             else:
                 break
         if len(path) < 2:
@@ -324,6 +390,10 @@ def refs(node: Node) -> list[Ref]:
         return refs(node.operand)
     if isinstance(node, Binary):
         return refs(node.left) + refs(node.right)
+    if isinstance(node, Call):
+        return [r for a in node.args for r in refs(a)]
+    if isinstance(node, Array):
+        return [r for a in node.items for r in refs(a)]
     return []
 
 
@@ -420,18 +490,24 @@ def _kind(v: Any) -> str:
 
 
 def evaluate(node: Node, lookup: Callable[[Ref], Any]) -> Any:
-    """Evaluate with ``lookup`` resolving references; raises :class:`ExprError` on type errors
-    and division by zero."""
+    """Evaluate with ``lookup`` resolving references; raises :class:`ExprError` on type errors,
+    division by zero, lists of different lengths and a function's refusals."""
     if isinstance(node, Const):
         return node.value
     if isinstance(node, Ref):
         return lookup(node)
+    if isinstance(node, Array):
+        return [evaluate(item, lookup) for item in node.items]
+    if isinstance(node, Call):
+        return _call(node, [evaluate(a, lookup) for a in node.args])
     if isinstance(node, Unary):
         v = evaluate(node.operand, lookup)
         if node.op == "not":
             if not isinstance(v, bool):
                 raise ExprError(f"'not' needs a boolean, got {_kind(v)} {v!r}", node.offset)
             return not v
+        if _is_vec(v):
+            return [-x for x in v] if node.op == "-" else list(v)
         if not _is_num(v):
             raise ExprError(f"unary {node.op!r} needs a number, got {_kind(v)} {v!r}", node.offset)
         return -v if node.op == "-" else v
@@ -458,10 +534,32 @@ def evaluate(node: Node, lookup: Callable[[Ref], Any]) -> Any:
         return {"<": a < b, "<=": a <= b, ">": a > b, ">=": a >= b}[op]
     if op == "+" and isinstance(a, str) and isinstance(b, str):
         return a + b
+    if op != "%" and (_is_vec(a) or _is_vec(b)) and (_is_vec(a) or _is_num(a)) and (_is_vec(b) or _is_num(b)):
+        return _elementwise(op, a, b, node.offset)
     if not (_is_num(a) and _is_num(b)):
         raise ExprError(f"cannot compute {_kind(a)} {a!r} {op} {_kind(b)} {b!r}", node.offset)
+    return _scalar(op, a, b, node.offset)
+
+
+def _is_vec(v: Any) -> bool:
+    return isinstance(v, (list, tuple)) and all(_is_num(x) for x in v)
+
+
+def _elementwise(op: str, a: Any, b: Any, offset: int) -> list[Any]:
+    """``a op b`` element by element: two lists of equal length, or a list and a number."""
+    if _is_vec(a) and _is_vec(b):
+        if len(a) != len(b):
+            ta, tb = Vector("number", len(a)), Vector("number", len(b))
+            raise ExprError(f"cannot compute {ta} {op} {tb}: the lengths differ", offset)
+        return [_scalar(op, x, y, offset) for x, y in zip(a, b, strict=True)]
+    if _is_vec(a):
+        return [_scalar(op, x, b, offset) for x in a]
+    return [_scalar(op, a, y, offset) for y in b]
+
+
+def _scalar(op: str, a: Any, b: Any, offset: int) -> Any:
     if op in ("/", "%") and b == 0:
-        raise ExprError(f"division by zero ({a!r} {op} 0)", node.offset)
+        raise ExprError(f"division by zero ({a!r} {op} 0)", offset)
     try:
         if isinstance(a, int) and isinstance(b, int) and op == "*" and _too_big(abs(a) * 1.0 * abs(b)):
             raise OverflowError("the product is too large")
@@ -469,7 +567,26 @@ def evaluate(node: Node, lookup: Callable[[Ref], Any]) -> Any:
         if _too_big(value) or (isinstance(value, float) and math.isinf(value) and _finite(a) and _finite(b)):
             raise OverflowError("the result is too large")
     except (OverflowError, ValueError) as exc:
-        raise ExprError(f"cannot compute {_short(a)} {op} {_short(b)}: {exc}", node.offset) from None
+        raise ExprError(f"cannot compute {_short(a)} {op} {_short(b)}: {exc}", offset) from None
+    return value
+
+
+def _start(node: Node) -> int:
+    """Where an expression's text begins (a binary node's own offset is its operator's)."""
+    return _start(node.left) if isinstance(node, Binary) else node.offset
+
+
+def _call(node: Call, args: list[Any]) -> Any:
+    try:
+        value = FUNCTIONS[node.name].run(node.name, args)
+    except FunctionError as exc:
+        raise ExprError(exc.message, node.offset if exc.arg is None else _start(node.args[exc.arg])) from None
+    except (OverflowError, ValueError) as exc:
+        raise ExprError(f"{node.name}: {exc}", node.offset) from None
+    given = [x for a in args for x in (a if isinstance(a, (list, tuple)) else [a])]
+    for x in value if isinstance(value, list) else [value]:
+        if _too_big(x) or (isinstance(x, float) and math.isinf(x) and all(map(_finite, given))):
+            raise ExprError(f"{node.name}: the result is too large", node.offset)
     return value
 
 
@@ -511,13 +628,26 @@ def infer(node: Node, ref_type: Callable[[Ref], Type]) -> Type:
         return "integer" if isinstance(v, int) and not isinstance(v, bool) else _kind(v)  # type: ignore[return-value]
     if isinstance(node, Ref):
         return ref_type(node)
+    if isinstance(node, Array):
+        items = [infer(item, ref_type) for item in node.items]
+        if all(t in ("number", "integer", "any") for t in items):
+            return Vector("integer" if all(t == "integer" for t in items) else "number", len(items))
+        return "array"
+    if isinstance(node, Call):
+        types = [infer(a, ref_type) for a in node.args]
+        try:
+            return FUNCTIONS[node.name].infer(node.name, types)
+        except FunctionError as exc:
+            raise ExprError(
+                exc.message, node.offset if exc.arg is None else _start(node.args[exc.arg])
+            ) from None
     if isinstance(node, Unary):
         t = infer(node.operand, ref_type)
         if node.op == "not":
             if t not in ("boolean", "any"):
                 raise ExprError(f"'not' needs a boolean, not {t}", node.offset)
             return "boolean"
-        if t not in ("number", "integer", "any"):
+        if not isinstance(t, Vector) and t not in ("number", "integer", "any"):
             raise ExprError(f"unary {node.op!r} needs a number, not {t}", node.offset)
         return t
     lt, rt = infer(node.left, ref_type), infer(node.right, ref_type)
@@ -536,11 +666,24 @@ def infer(node: Node, ref_type: Callable[[Ref], Type]) -> Type:
         return "boolean"
     if op == "+" and {lt, rt} <= {"string", "any"} and "string" in (lt, rt):
         return "string"
+    if isinstance(lt, Vector) or isinstance(rt, Vector):
+        return _infer_elementwise(op, lt, rt, node.offset)
     if lt not in numeric or rt not in numeric:
         raise ExprError(f"cannot compute {lt} {op} {rt}", node.offset)
     if "any" in (lt, rt):
         return "any"
     return "integer" if lt == rt == "integer" and op != "/" else "number"
+
+
+def _infer_elementwise(op: str, lt: Type, rt: Type, offset: int) -> Vector:
+    if op == "%" or not all(isinstance(t, Vector) or t in ("number", "integer", "any") for t in (lt, rt)):
+        raise ExprError(f"cannot compute {lt} {op} {rt}", offset)
+    lengths = [t.length for t in (lt, rt) if isinstance(t, Vector) and t.length is not None]
+    if len(lengths) == 2 and lengths[0] != lengths[1]:
+        raise ExprError(f"cannot compute {lt} {op} {rt}: the lengths differ", offset)
+    items = [t.item if isinstance(t, Vector) else t for t in (lt, rt)]
+    integer = items == ["integer", "integer"] and op != "/"
+    return Vector("integer" if integer else "number", lengths[0] if lengths else None)
 
 
 def render(t: Template, lookup: Callable[[Ref], Any]) -> Any:

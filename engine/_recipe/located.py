@@ -9,12 +9,13 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
+from pydantic_core import ErrorDetails
 
 from microalign.engine._core.errors import Diagnostics
 from microalign.engine._recipe.model import IDENTIFIER
 from microalign.engine._recipe.source import Located, Path_
 
-__all__ = ["data_path", "model_keys", "path_name", "report_validation", "validate_strict"]
+__all__ = ["data_path", "model_keys", "path_name", "report_errors", "report_validation", "validate_strict"]
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -109,9 +110,27 @@ def report_validation(
     """Add one located problem per pydantic error. ``base`` is where ``data`` sits in the file;
     ``skip`` drops errors at paths already reported otherwise (a broken ``${...}``, a value the
     loader refused); ``fields_at`` lists the keys allowed at a path (for "did you mean")."""
+    report_errors(
+        exc.errors(include_url=False), data, base, src, diag, fields_at=fields_at, skip=skip, what=what
+    )
+
+
+def report_errors(
+    details: list[ErrorDetails],
+    data: Any,
+    base: Path_,
+    src: Located,
+    diag: Diagnostics,
+    *,
+    fields_at: Callable[[Path_], list[str] | None] = lambda _p: None,
+    skip: Callable[[Path_], bool] = lambda _p: False,
+    what: str = "",
+) -> None:
+    """:func:`report_validation` for errors already taken out of their exception (some of them,
+    or with their ``input`` shown as the recipe writes it)."""
     prefix = f"{what}: " if what else ""
     errors = []
-    for err in exc.errors(include_url=False):
+    for err in details:
         path, rest = data_path(data, tuple(err["loc"]))
         full = (*base, *path)
         if not skip(path) and not any(src.is_invalid(full[:n]) for n in range(len(full), 0, -1)):
