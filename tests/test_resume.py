@@ -132,25 +132,31 @@ def test_a_failed_run_resumes_with_a_corrected_value(tmp_path: Path) -> None:
         "run",
         str(ALIGN),
         "--dry-run",
-        "--set",
-        "vars.tolerance_deg=-1",
+        "--set",  # the tube swept where it is not: a failure only the run finds (validate cannot)
+        "vars.tube_sweep_um=[300, 310, 320, 330, 340]",
         "--logs",
         str(tmp_path),
         "--json",
         timeout=300,
     )
-    assert out.returncode == 1
+    assert out.returncode == 1, out.stderr
     run_dir = Path(out.json()["run_dir"])
     before = summary(run_dir)
-    assert before["status"] == "failed"
+    assert before["status"] == "failed" and before["error"]["step"] == "tube_L"
     fixed = run_cli(
-        "run", "--resume", str(run_dir), "--set", "vars.tolerance_deg=0.05", "--json", timeout=300
+        "run",
+        "--resume",
+        str(run_dir),
+        "--set",
+        "vars.tube_sweep_um=[30, 55, 80, 105, 130]",
+        "--json",
+        timeout=300,
     )
     assert fixed.returncode == 0, fixed.stderr
     after = summary(run_dir)
     assert after["status"] == "succeeded"
-    assert after["resumed"][0]["from_step"] == "closed_loop"  # the loop holding the failed step, whole
-    assert after["steps"]["turn"] == before["steps"]["turn"]
+    assert after["resumed"][0]["from_step"] == "tube_L"
+    assert after["steps"]["rim_L"] == before["steps"]["rim_L"]  # reused, not measured again
     assert after["truth"]["hole_tube_angle_deg"] <= 0.05
 
 
