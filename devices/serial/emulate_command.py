@@ -9,7 +9,6 @@ beside them.
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import time
@@ -81,6 +80,8 @@ def _emulate(args: argparse.Namespace) -> int:
                 return EXIT_USAGE
         ports = {name: s.path for name, s in served.items()}
         if args.json:
+            import json  # here: `microalign --help` imports this module
+
             print(json.dumps(ports), flush=True)
         else:
             for name, path in ports.items():

@@ -8,7 +8,6 @@ module to build its parser.
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import time
@@ -113,6 +112,8 @@ def _reexecute(args: argparse.Namespace, run_dir: Path) -> int:
         plugins.pm.register(Console(), name="microalign.console")
     outcome = reexecute(run_dir, plugins, recipe=args.recipe, sets=args.sets, logs_dir=args.logs)
     if args.json:
+        import json  # here: `microalign --help` imports this module and json costs it 7 ms
+
         print(json.dumps(outcome.as_json(), default=str))
     else:
         print("\n".join(outcome.lines(run_dir)))

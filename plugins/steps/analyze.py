@@ -8,7 +8,6 @@ module to build its parser.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -81,6 +80,8 @@ def _analyze(args: argparse.Namespace) -> int:
         raise MicroalignError(f"--calibration: {exc}") from None
     outputs, log = run_alone(load_plugins(args.plugin).registry, STEP, params, calibration)
     if args.json:
+        import json  # here: `microalign --help` imports this module
+
         print(json.dumps(outputs))
         return EXIT_OK
     for line in log:
