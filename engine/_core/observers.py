@@ -62,16 +62,26 @@ class Observers:
             ]
         self._detached: set[str] = set()
         self.unwritable: OSError | None = None  # an observer's write that found the disk full
+        self.lost_files: list[OSError] = []
+        """Files an observer keeps in the record and could not write, for another reason than a
+        full disk (which stops the run: :attr:`unwritable`): the record says they are missing."""
+        self.on_failure: Callable[[str], None] | None = None
+        """Told each failure too (the runner's: a ``warning`` event in the record)."""
         self._on_error = on_error or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
 
     def _failed(self, plugin: str, hook: str, exc: Exception) -> None:
-        if isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS and self.unwritable is None:
-            self.unwritable = exc
+        if isinstance(exc, OSError) and exc.errno in NO_SPACE_ERRNOS:
+            self.unwritable = self.unwritable or exc
+        elif isinstance(exc, OSError) and exc.filename:
+            self.lost_files.append(exc)
         self._detached.add(plugin)
-        self._on_error(
+        message = (
             f"observer {plugin!r} failed in {hook} ({type(exc).__name__}: {exc}); "
             "it is detached for the rest of the run"
         )
+        self._on_error(message)
+        if self.on_failure is not None:
+            self.on_failure(message)
 
     def _call(self, hook: str, kwargs: dict[str, Any]) -> None:
         opened: list[tuple[str, Generator[Any, Any, Any], bool]] = []

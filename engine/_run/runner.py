@@ -191,6 +191,8 @@ class Runner:
                     f"cannot create a run folder under {self.logs_dir}: {exc.strerror or exc}"
                 ) from None
         record = RunRecord(run_dir)
+        self.obs.lost_files.clear()
+        self.obs.on_failure = lambda message: record.event("warning", message=message)
         specs = self.compiled.devices["fake" if self.dry_run else "real"]
         cameras = tuple(n for n, d in specs.items() if d.kind.provides(Camera))
         info = RunInfo(
@@ -379,6 +381,8 @@ class Runner:
         summary = jsonable_object(summary)
         if record.unwritten is not None or self.obs.unwritable is not None:
             record.release_reserve()  # the room kept for this: the events waiting, the summary
+        elif self.obs.lost_files:  # a plugin's file it could not write, the disk not full
+            summary["record_error"] = self._lost_files()
         written = True
         try:
             record.write_summary(summary)
@@ -393,6 +397,9 @@ class Runner:
                 summary["record_error"] = (
                     f"the run record is incomplete: {write_failure(self.obs.unwritable)}"
                 )
+            elif self.obs.lost_files and "record_error" not in summary:
+                summary["record_error"] = self._lost_files()
+        self.obs.on_failure = None
         record.event(
             "run_finished",
             status=status,
@@ -405,6 +412,10 @@ class Runner:
         if lost is not None and "record_error" not in summary:
             summary["record_error"] = f"the run record is incomplete: {lost}"
         return summary
+
+    def _lost_files(self) -> str:
+        lost = "; ".join(write_failure(exc) for exc in self.obs.lost_files)
+        return f"the run record is incomplete: {lost}"
 
 
 class Sequencer:
