@@ -8,6 +8,7 @@ recording verified by Rerun's own tool, the run marked ``killed``, nothing delet
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -136,6 +137,25 @@ def test_a_repaired_run_is_listed_killed_and_not_repaired_twice(repaired) -> Non
     again = run_cli("repair", str(run_dir))
     assert again.returncode == 1
     assert again.stderr == f"error: {run_dir}: the run ended (killed): nothing to repair\n"
+
+
+def test_force_on_an_ended_run_repairs_its_files_and_keeps_its_record(repaired, tmp_path, rerun_env) -> None:
+    """``repair --force`` on a run that ended (here the repaired one, its recording cut short
+    again): the recording made whole, the events and summary left as they were."""
+    run_dir = tmp_path / repaired[0].name
+    shutil.copytree(repaired[0], run_dir)
+    whole = (run_dir / "run.rrd").read_bytes()
+    (run_dir / "run.rrd").write_bytes(whole[: len(whole) - 100])  # no footer, a torn last message
+    kept = {name: (run_dir / name).read_bytes() for name in ("events.jsonl", "summary.json")}
+    out = run_cli("repair", str(run_dir), "--force", timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert (
+        out.stdout.splitlines()[0]
+        == f"{run_dir}: the run had ended (killed); its files repaired where they needed it"
+    )
+    assert {name: (run_dir / name).read_bytes() for name in kept} == kept
+    assert_verifies(rerun_env, run_dir / "run.rrd")
+    assert json.loads((run_dir / "repair.json").read_text())["summary_kept"] is True
 
 
 def test_a_torn_last_event_is_set_aside(tmp_path: Path) -> None:

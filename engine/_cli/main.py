@@ -335,7 +335,11 @@ def _parser() -> argparse.ArgumentParser:
         "run_dir", help="the killed run's folder, or its run id (or a prefix of one) under --logs"
     )
     _logs(rpr, "where run records are (default: $MICROALIGN_LOGS or ./logs)")
-    rpr.add_argument("--force", action="store_true", help="repair even a run whose summary.json exists")
+    rpr.add_argument(
+        "--force",
+        action="store_true",
+        help="also a run that ended: repair its files (the recording), its events and summary kept as they are",
+    )
     rpr.add_argument("--json", action="store_true", help="print what was found and done as JSON")
     _add_command(sub, plugin_commands.pop("emulate", None))
     ct = sub.add_parser(

@@ -99,7 +99,9 @@ def cmd_repair(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report.as_json()))
         return EXIT_OK
-    if report.status == "killed":
+    if report.summary_kept:
+        print(f"{run_dir}: the run had ended ({report.status}); its files repaired where they needed it")
+    elif report.status == "killed":
         print(f"{run_dir}: marked killed")
     else:
         print(f"{run_dir}: its summary rebuilt; the run had finished ({report.status})")

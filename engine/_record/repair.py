@@ -60,6 +60,9 @@ class Repair:
     """The plugins' files by kind, and how each was found or left (``repair.json`` has them at
     its top level: ``"recording": "repaired"``)."""
     status: str = "killed"  # the status the record ends with
+    summary_kept: bool = False
+    """The run had ended whole (``--force``): only its files were looked at, its events and
+    summary left as they are."""
 
     @property
     def recording(self) -> str:
@@ -75,6 +78,7 @@ class Repair:
             **self.files,
             "actions": self.actions,
             "status": self.status,
+            **({"summary_kept": True} if self.summary_kept else {}),
         }
 
 
@@ -172,6 +176,7 @@ def _repair(run_dir: Path, force: bool, hook: Any) -> Repair:
     executed = 0
     last_error: dict[str, Any] | None = None
     finished: dict[str, Any] | None = None
+    ended: dict[str, Any] | None = None
     for e in events:
         kind = e.get("event")
         if kind == "step_started":
@@ -190,7 +195,9 @@ def _repair(run_dir: Path, force: bool, hook: Any) -> Repair:
         elif kind == "repeat_finished" and e.get("id"):
             steps[e["id"]] = {"iterations": e.get("iterations"), "converged": e.get("converged")}
         elif kind == "run_finished":
-            if e.get("summary_written") is not False:
+            if e.get("summary_written") is not False and force and (run_dir / SUMMARY).is_file():
+                ended = e  # it ended whole: with --force, only its files (the recording) are repaired
+            elif e.get("summary_written") is not False:
                 raise MicroalignError(
                     f"{run_dir}: the run finished ({e.get('status')}) but has no {SUMMARY}; not a kill"
                 )
@@ -213,6 +220,11 @@ def _repair(run_dir: Path, force: bool, hook: Any) -> Repair:
     for repaired in hook.microalign_repair_record(run_dir=run_dir) if hook is not None else ():
         report.files[repaired.kind] = repaired.state
         report.actions.extend(repaired.actions)
+    if ended is not None:
+        report.status, report.summary_kept = str(ended.get("status")), True
+        report.actions.append(f"{EVENTS} and {SUMMARY} kept as they are: the run had ended")
+        _write(run_dir / REPAIR, json.dumps(report.as_json(), indent=2) + "\n")
+        return report
     name = run_dir.name
     summary = {
         "run_id": created.get("run_id", name.rsplit("-", 1)[-1]),
