@@ -119,6 +119,27 @@ def test_reexecuting_an_unchanged_recipe_reproduces_its_outputs_exactly(
 
 
 @pytest.mark.slow
+def test_a_calibrate_run_reexecutes_identically(tmp_path: Path) -> None:
+    """The calibration.yaml a ``calibrate`` step writes beside frames/ is the run's result, not
+    what the frames were taken with (that copy is in frames/): it neither clashes with the
+    frames' own nor counts; the result's path, into each run's folder, compares relative to it."""
+    made = run_cli(
+        "run", "calibrate", "--dry-run", "--no-rrd", "--logs", str(tmp_path), "--json", timeout=300
+    )
+    assert made.returncode == 0, made.stderr
+    run_dir = Path(made.json()["run_dir"])
+    assert (run_dir / "calibration.yaml").read_bytes() != (
+        run_dir / "frames" / "calibration.yaml"
+    ).read_bytes()
+    out = run_cli("replay", str(run_dir), "--reexecute", "--logs", str(tmp_path), "--json", timeout=300)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.splitlines()[-1])
+    assert (report["status"], report["identical"], report["differences"]) == ("succeeded", True, [])
+    new = json.loads((Path(report["run_dir"]) / "summary.json").read_text())
+    assert new["steps"]["cal"]["file"] == str(Path(report["run_dir"]) / "calibration.yaml")
+
+
+@pytest.mark.slow
 def test_a_changed_recipe_is_diffed_and_its_distance_reported(aligned: Path, tmp_path: Path) -> None:
     out = run_cli(
         "replay",

@@ -34,7 +34,7 @@ from microalign.engine._core.observers import Observers
 from microalign.engine._recipe import shipped
 from microalign.engine._recipe.check import check
 from microalign.engine._recipe.load import apply_override
-from microalign.engine._recipe.source import Located, load_file
+from microalign.engine._recipe.source import MAX_BYTES, FileRefused, Located, load_file, read_limited
 from microalign.engine._record.layout import (
     EVENTS,
     FRAMES_DIR,
@@ -147,11 +147,21 @@ def _same(a: Any, b: Any) -> bool:
     return bool(a == b)
 
 
+def _inside(value: Any, summary: Mapping[str, Any]) -> Any:
+    """A path into the summary's own run folder (a file a step wrote there, such as a
+    ``calibrate`` step's result), relative to it: two runs' copies of one file compare equal."""
+    root = summary.get("run_dir")
+    if isinstance(value, str) and isinstance(root, str) and value.startswith(root.rstrip("/") + "/"):
+        return ("in the run's folder", value[len(root.rstrip("/")) + 1 :])
+    return value
+
+
 def compare_outputs(
     old: Mapping[str, Any], new: Mapping[str, Any], skip: Iterable[str] = ()
 ) -> tuple[int, list[tuple[str, Any, Any]]]:
     """Compare two summaries' ``outputs`` and ``steps`` value for value (leaving out the steps
-    in ``skip``: a ``confirm``'s outputs say who answered, not what was measured)."""
+    in ``skip``: a ``confirm``'s outputs say who answered, not what was measured; a path into
+    each run's own folder compared relative to it)."""
     differences: list[tuple[str, Any, Any]] = []
     compared = 0
     skipped = tuple(f"steps.{s}." for s in skip)
@@ -162,7 +172,7 @@ def compare_outputs(
             if path.startswith(skipped):
                 continue
             compared += 1
-            if path not in a or path not in b or not _same(a[path], b[path]):
+            if path not in a or path not in b or not _same(_inside(a[path], old), _inside(b[path], new)):
                 differences.append((path, a.get(path, "(absent)"), b.get(path, "(absent)")))
     return compared, differences
 
@@ -214,14 +224,20 @@ def _frames_of(folder: Path, recipe: Path | None) -> tuple[Path, dict[str, Any] 
 
 def _own_calibration(frames_dir: Path) -> Path | None:
     """The frame set's own ``calibration.yaml``: beside ``frames.jsonl`` (where a run keeps its
-    copy) or, for a set in a ``frames/`` folder, beside that folder. Two that differ are
-    refused: which one the frames were taken with cannot be told."""
-    found = [
-        p for p in (frames_dir / "calibration.yaml", frames_dir.parent / "calibration.yaml") if p.is_file()
-    ]
-    if frames_dir.name != FRAMES_DIR:
-        found = found[:1]
-    if len(found) == 2 and found[0].read_bytes() != found[1].read_bytes():
+    copy) or, for a set made elsewhere in a ``frames/`` folder, beside that folder. Two that
+    differ are refused: which one the frames were taken with cannot be told. In a run's record
+    the file beside ``frames/`` is something the run made (a ``calibrate`` step's result), not
+    what its frames were taken with: only the copy in ``frames/`` counts."""
+    places = [frames_dir / "calibration.yaml"]
+    if frames_dir.name == FRAMES_DIR and not is_run(frames_dir.parent):
+        places.append(frames_dir.parent / "calibration.yaml")
+    found = [p for p in places if p.exists()]
+    for path in found:  # named, not skipped: a FIFO, a folder, one too big to be a calibration
+        try:
+            read_limited(path, MAX_BYTES)
+        except (OSError, FileRefused) as exc:
+            raise MicroalignError(f"{path}: the frame set's calibration cannot be read: {exc}") from None
+    if len(found) == 2 and read_limited(found[0], MAX_BYTES) != read_limited(found[1], MAX_BYTES):
         raise MicroalignError(
             f"{frames_dir}: the frame set has two calibration files that differ, {found[0]} and {found[1]}: "
             "keep the one the frames were taken with"
