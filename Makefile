@@ -35,7 +35,7 @@ test: sync
 # worksteal 475 s, load 536 s, 4 workers 511 s (they only contend). The project's own modules
 # are compiled first, as sync compiles the installed ones: most tests start `microalign` processes.
 check: typecheck
-	$(BIN)/python -m compileall -q engine plugins devices tests examples benchmarks
+	$(BIN)/python -m compileall -q microalign engine plugins devices tests examples benchmarks
 	$(BIN)/lint-imports
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q -n auto --dist worksteal
@@ -55,13 +55,10 @@ lock: $(UV)
 bench: sync
 	$(BIN)/python benchmarks/run.py
 
-# mypy does not understand setuptools' package-dir mapping: give it a tree shaped like the
-# installed namespace package, made of symlinks.
+# The microalign/ folder is the installed package's shape (its engine, plugins, devices and
+# recipes are links to the top-level folders): mypy checks it as it is installed.
 typecheck:
-	mkdir -p .typecheck/microalign
-	for d in engine plugins devices; do ln -sfn ../../$$d .typecheck/microalign/$$d; done
-	MYPYPATH=.typecheck $(BIN)/mypy --namespace-packages --explicit-package-bases \
-		-p microalign.engine -p microalign.plugins -p microalign.devices
+	$(BIN)/mypy -p microalign
 
 lint: sync
 	$(BIN)/ruff check .

@@ -98,6 +98,7 @@ if TYPE_CHECKING:
     )
     from microalign.engine._recipe.shipped import (
         find_calibration,
+        resolve_recipe,
     )
     from microalign.engine._recipe.source import (
         DataPath,
@@ -115,6 +116,10 @@ if TYPE_CHECKING:
     )
     from microalign.engine._record.listing import (
         resolve_run,
+    )
+    from microalign.engine._run.preflight import (
+        needs_preflight,
+        preflight,
     )
     from microalign.engine._run.reexecute import (
         reexecute,
@@ -193,7 +198,10 @@ _EXPORTS = {
         "report_validation",
         "validate_strict",
     ),
-    "_recipe.shipped": ("find_calibration",),
+    "_recipe.shipped": (
+        "find_calibration",
+        "resolve_recipe",
+    ),
     "_recipe.source": (
         "DataPath",
         "FileRefused",
@@ -209,6 +217,10 @@ _EXPORTS = {
         "RECORDING",
     ),
     "_record.listing": ("resolve_run",),
+    "_run.preflight": (
+        "needs_preflight",
+        "preflight",
+    ),
     "_run.reexecute": ("reexecute",),
     "_run.standalone": ("run_alone",),
     "hookspecs": (
@@ -277,9 +289,12 @@ __all__ = [
     "load_text",
     "logs_dir",
     "model_keys",
+    "needs_preflight",
+    "preflight",
     "read_limited",
     "reexecute",
     "report_validation",
+    "resolve_recipe",
     "resolve_run",
     "run_alone",
     "step",

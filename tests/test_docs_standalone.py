@@ -36,6 +36,7 @@ AREAS = (
     "docs/",
     "recipes/",
     "examples/",
+    "microalign/",
     "engine/",
     "plugins/",
     "devices/",

@@ -133,7 +133,8 @@ def report_errors(
     for err in details:
         path, rest = data_path(data, tuple(err["loc"]))
         full = (*base, *path)
-        if not skip(path) and not any(src.is_invalid(full[:n]) for n in range(len(full), 0, -1)):
+        skipped = skip(path) and err["type"] != "extra_forbidden"  # a key misspelled: its value is no excuse
+        if not skipped and not any(src.is_invalid(full[:n]) for n in range(len(full), 0, -1)):
             errors.append((err, path, rest, full))
     extras: dict[Path_, list[str]] = {}
     for err, path, _, _ in errors:

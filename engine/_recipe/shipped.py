@@ -71,7 +71,7 @@ def _is_file(path: Path) -> bool:
 def shipped_dir() -> Path:
     """The folder of the shipped recipes (inside the installed package, or the checkout's
     ``recipes/`` in an editable install)."""
-    return Path(str(resources.files(PACKAGE)))
+    return Path(str(resources.files(PACKAGE))).resolve()  # in a checkout, microalign/recipes is a link
 
 
 def recipe_names() -> list[str]:

@@ -176,7 +176,7 @@ def _repair(run_dir: Path, force: bool, hook: Any) -> Repair:
     executed = 0
     last_error: dict[str, Any] | None = None
     finished: dict[str, Any] | None = None
-    ended: dict[str, Any] | None = None
+    ended_whole: dict[str, Any] | None = None
     for e in events:
         kind = e.get("event")
         if kind == "step_started":
@@ -196,7 +196,7 @@ def _repair(run_dir: Path, force: bool, hook: Any) -> Repair:
             steps[e["id"]] = {"iterations": e.get("iterations"), "converged": e.get("converged")}
         elif kind == "run_finished":
             if e.get("summary_written") is not False and force and (run_dir / SUMMARY).is_file():
-                ended = e  # it ended whole: with --force, only its files (the recording) are repaired
+                ended_whole = e  # it ended whole: with --force, only its files (the recording) are repaired
             elif e.get("summary_written") is not False:
                 raise MicroalignError(
                     f"{run_dir}: the run finished ({e.get('status')}) but has no {SUMMARY}; not a kill"
@@ -220,8 +220,8 @@ def _repair(run_dir: Path, force: bool, hook: Any) -> Repair:
     for repaired in hook.microalign_repair_record(run_dir=run_dir) if hook is not None else ():
         report.files[repaired.kind] = repaired.state
         report.actions.extend(repaired.actions)
-    if ended is not None:
-        report.status, report.summary_kept = str(ended.get("status")), True
+    if ended_whole is not None:
+        report.status, report.summary_kept = str(ended_whole.get("status")), True
         report.actions.append(f"{EVENTS} and {SUMMARY} kept as they are: the run had ended")
         _write(run_dir / REPAIR, json.dumps(report.as_json(), indent=2) + "\n")
         return report
